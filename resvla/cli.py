@@ -1,0 +1,74 @@
+"""`resvla` command line. Each subcommand lives in its own module, which defines
+`configure(parser)` (its arguments) and `run(args) -> int`; modules are imported
+only when their command runs, so `resvla --help` stays fast."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+# MuJoCo needs a headless GL backend; set it before anything imports mujoco.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+COMMANDS = {
+    "quickstart": ("resvla.quickstart", "collect MT10 demos, train ResVLA and the π0 baseline, evaluate, plot"),
+    "collect": ("resvla.collect", "scripted Meta-World demonstrations → a LeRobotDataset v3"),
+    "train": ("resvla.train", "train a policy on a LeRobotDataset v3"),
+    "eval": ("resvla.evaluate", "closed-loop evaluation on Meta-World with 95%% Wilson intervals"),
+    "serve": ("resvla.serve", "serve a checkpoint over the openpi websocket protocol"),
+    "experiment": ("resvla.experiment", "run a paper-hypothesis preset (several seeds, report)"),
+    "bench": ("resvla.bench", "latency / throughput benchmark of every variant, side by side"),
+}
+
+
+def _module(name: str):
+    try:
+        return importlib.import_module(COMMANDS[name][0])
+    except ModuleNotFoundError as e:
+        if e.name == COMMANDS[name][0]:
+            return None
+        raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(
+        prog="resvla",
+        description="ResVLA: anchor a generative VLA policy on a regressed low-frequency intent, "
+        "then refine it with a residual flow bridge.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    # Only the chosen command's module is imported (and so configured in full).
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    for name, (_, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if name == chosen:
+            mod = _module(name)
+            if mod is None:
+                p.set_defaults(_missing=name)
+            else:
+                mod.configure(p)
+                p.set_defaults(_run=mod.run)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    if getattr(args, "_missing", None):
+        print(f"resvla {args._missing}: not built yet", file=sys.stderr)
+        return 2
+    from resvla.errors import UserError
+
+    try:
+        return int(args._run(args) or 0)
+    except UserError as e:
+        print(f"resvla {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\nresvla {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Networks: backbones (observation → condition tokens), the intent anchor, the flow expert."""

@@ -1,0 +1,168 @@
+"""Policy configuration: the three variants, the two ResVLA presets, every knob.
+
+    variant      source of the flow                   what is learned
+    resvla       N(anchor(c), σ²)                     intent anchor (low-pass DCT) + residual bridge
+    pi0          N(0, I)                              flow from noise (π0 / openpi)
+    regression   —                                    the chunk itself, one deterministic pass
+
+`make_config(variant, preset, **overrides)` resolves a preset into explicit values;
+the resolved config (not the preset name) is what a checkpoint records and what
+runs, so the preset table below is the single place presets are defined.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+from resvla.config import ConfigError, from_dict
+
+Variant = Literal["resvla", "pi0", "regression"]
+
+
+@dataclass
+class TinyBackboneConfig:
+    """Trains from scratch on a CPU: strided-conv patch encoder + hashed-word text embedding."""
+
+    conv_channels: tuple[int, ...] = (32, 64, 96)  # one stride-2 conv each, then a stride-2 conv to `width`
+    vocab_size: int = 2048  # words are hashed into this many buckets (no tokenizer to ship)
+    max_text_tokens: int = 16
+
+
+@dataclass
+class FrozenBackboneConfig:
+    """Frozen ImageNet EfficientNet-Lite0 spatial features + MiniLM-L6 sentence embedding."""
+
+    feature_cache: bool = True  # precompute frozen features once per dataset (no image augmentation then)
+    image_resolution: int = 96  # input side length for EfficientNet
+
+
+@dataclass
+class QwenBackboneConfig:
+    """Qwen2.5-VL / Qwen3-VL through transformers."""
+
+    model: str = ""  # local directory or hub id
+    tune: Literal["frozen", "lora", "full"] = "lora"
+    lora_rank: int = 16
+    lora_alpha: int = 32
+    anchor_layers: tuple[int, ...] = ()  # hidden-state layers the anchor reads (empty: a default split)
+    expert_layers: tuple[int, ...] = ()  # hidden-state layers the flow expert reads
+    dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    gradient_checkpointing: bool = False
+
+
+@dataclass
+class BackboneConfig:
+    name: Literal["tiny", "frozen", "qwen-vl"] = "tiny"
+    width: int = 128  # condition-token width handed to the heads
+    tiny: TinyBackboneConfig = field(default_factory=TinyBackboneConfig)
+    frozen: FrozenBackboneConfig = field(default_factory=FrozenBackboneConfig)
+    qwen: QwenBackboneConfig = field(default_factory=QwenBackboneConfig)
+
+
+@dataclass
+class PolicyConfig:
+    variant: Variant = "resvla"
+    preset: str = "paper"  # informational once resolved: which preset the values came from
+
+    # Features.
+    action_dim: int = 4
+    state_dim: int = 4  # 0: no proprio state
+    image_keys: tuple[str, ...] = ()  # e.g. ("observation.images.corner2",); empty: state-only
+    image_size: tuple[int, int] = (96, 96)  # (H, W) the backbone sees; inputs are resized to it
+    chunk_size: int = 16  # T, the action horizon predicted at once
+    n_action_steps: int = 8  # executed from each chunk before re-planning
+    # Per-feature normalization: "mean_std", "quantile" (q01/q99 → [-1, 1]) or "identity".
+    normalization: dict[str, str] = field(
+        default_factory=lambda: {"observation.state": "mean_std", "action": "mean_std"}
+    )
+
+    # Networks (shared by every variant).
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    hidden: int = 128  # width of the anchor and the expert
+    heads: int = 4
+    expert_depth: int = 4
+    anchor_depth: int = 2
+    anchor_queries: int = 8  # learnable intent queries (the release uses 32)
+    dropout: float = 0.0
+
+    # Flow matching (pi0 and resvla). Convention: t=0 source, t=1 data.
+    time_sampler: Literal["uniform", "beta"] = "uniform"  # beta: t = 1 − Beta(1.5, 1)
+    nfe: int = 4  # default Euler steps at inference
+
+    # ResVLA only.
+    source_sigma: float = 0.1  # std of the source around the anchor
+    cutoff: Literal["fixed", "energy", "learned"] = "fixed"
+    cutoff_k: int = 3  # fixed: modes kept; energy: resolved from data; learned: ignored
+    energy_fraction: float = 0.95  # energy: keep the smallest k holding this share of spectral energy
+    gumbel_tau: float = 1.0  # learned cutoff: Gumbel-softmax temperature
+    anchor_loss: Literal["time", "dct"] = "time"  # where the anchor's squared error is measured
+    anchor_weight: float = 1.0  # λ_sem
+    adaptive_anchor_weight: bool = False  # release: fm + 0.25·(fm/anchor).detach()·anchor
+    detach_anchor: bool = True  # stop the flow loss's gradient into the anchor (release: False)
+
+    def __post_init__(self):
+        validate(self)
+
+
+def validate(cfg: PolicyConfig) -> None:
+    def bad(msg):
+        raise ConfigError(msg)
+
+    if cfg.action_dim < 1:
+        bad(f"action_dim must be ≥ 1, got {cfg.action_dim}")
+    if cfg.state_dim < 0:
+        bad(f"state_dim must be ≥ 0, got {cfg.state_dim}")
+    if cfg.chunk_size < 1 or not 1 <= cfg.n_action_steps <= cfg.chunk_size:
+        bad(f"need 1 ≤ n_action_steps ({cfg.n_action_steps}) ≤ chunk_size ({cfg.chunk_size})")
+    if cfg.nfe < 1:
+        bad(f"nfe must be ≥ 1, got {cfg.nfe}")
+    if cfg.hidden % cfg.heads:
+        bad(f"hidden ({cfg.hidden}) must be divisible by heads ({cfg.heads})")
+    if cfg.variant == "resvla":
+        if cfg.cutoff in ("fixed", "energy") and not 1 <= cfg.cutoff_k <= cfg.chunk_size:
+            bad(f"cutoff_k must be in [1, chunk_size={cfg.chunk_size}], got {cfg.cutoff_k}")
+        if cfg.source_sigma < 0:
+            bad(f"source_sigma must be ≥ 0, got {cfg.source_sigma}")
+        if not 0 < cfg.energy_fraction <= 1:
+            bad(f"energy_fraction must be in (0, 1], got {cfg.energy_fraction}")
+    for key, mode in cfg.normalization.items():
+        if mode not in ("mean_std", "quantile", "identity"):
+            bad(f"normalization[{key!r}] must be mean_std, quantile or identity, got {mode!r}")
+    for key in cfg.image_keys:
+        if not key.startswith("observation.images."):
+            bad(f"image key {key!r} must start with 'observation.images.'")
+
+
+# Values that differ from the dataclass defaults, per (variant, preset).
+# `paper`: the ICML text (Alg. 1). `release`: the authors' released code (NOTES §1).
+PRESETS: dict[tuple[str, str], dict] = {
+    ("resvla", "paper"): dict(
+        source_sigma=0.1, cutoff="fixed", cutoff_k=3, anchor_loss="time", anchor_weight=1.0,
+        adaptive_anchor_weight=False, detach_anchor=True, time_sampler="uniform", nfe=4,
+    ),
+    ("resvla", "release"): dict(
+        source_sigma=1.0, cutoff="learned", anchor_loss="dct", adaptive_anchor_weight=True,
+        detach_anchor=False, time_sampler="beta", nfe=4,
+    ),
+    ("pi0", "default"): dict(time_sampler="beta", nfe=10),
+    ("regression", "default"): dict(nfe=1),
+}
+
+
+def presets_for(variant: str) -> list[str]:
+    return [p for v, p in PRESETS if v == variant]
+
+
+def make_config(variant: str = "resvla", preset: str | None = None, **overrides) -> PolicyConfig:
+    """Resolve a preset, then apply explicit overrides (nested dicts allowed for `backbone`)."""
+    if variant not in ("resvla", "pi0", "regression"):
+        raise ConfigError(f"unknown variant {variant!r}; choose resvla, pi0 or regression")
+    preset = preset or ("paper" if variant == "resvla" else "default")
+    if (variant, preset) not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} for {variant}; choose {', '.join(presets_for(variant))}")
+    values = {**PRESETS[(variant, preset)], **overrides, "variant": variant, "preset": preset}
+    if isinstance(values.get("backbone"), BackboneConfig):
+        values["backbone"] = dataclasses.asdict(values["backbone"])
+    return from_dict(PolicyConfig, values)
