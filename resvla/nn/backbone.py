@@ -4,6 +4,10 @@ Every backbone (`tiny` trains from scratch on a CPU; `frozen` and `qwen-vl` wrap
 pretrained encoders) returns a `Condition`. The released ResVLA reads different
 VLM layers for the anchor (earlier) and the flow expert (later), so a backbone may
 give the anchor its own tokens; when it does not, both read the same ones.
+
+Backbones with a frozen part may let it be computed once per dataset: `precompute`
+returns those features (a feature cache stores them under batch keys
+`features.<name>`), and `forward(..., features=...)` then skips the frozen encoders.
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+FEATURE_PREFIX = "features."
 
 
 @dataclass
@@ -36,8 +42,36 @@ class Backbone(nn.Module):
     width: int
 
     def forward(
-        self, images: dict[str, torch.Tensor], text: list[str], state: torch.Tensor | None
+        self,
+        images: dict[str, torch.Tensor],
+        text: list[str],
+        state: torch.Tensor | None,
+        features: dict[str, torch.Tensor] | None = None,
     ) -> Condition:
         """images: {camera key: (B, 3, H, W) float in [0, 1]}; text: B instructions;
-        state: (B, S) normalized proprio or None."""
+        state: (B, S) normalized proprio or None; features: precomputed frozen
+        features (names without the `features.` prefix) or None."""
         raise NotImplementedError
+
+    @torch.no_grad()
+    def precompute(self, images: dict[str, torch.Tensor], text: list[str]) -> dict[str, torch.Tensor] | None:
+        """Frozen features worth caching per frame, or None when there are none."""
+        return None
+
+
+def build_backbone(cfg) -> Backbone:
+    """The backbone a `PolicyConfig` names. Pretrained ones import lazily (heavy deps)."""
+    name = cfg.backbone.name
+    if name == "tiny":
+        from resvla.nn.tiny import TinyBackbone
+
+        return TinyBackbone(cfg)
+    if name == "frozen":
+        from resvla.nn.frozen import FrozenBackbone
+
+        return FrozenBackbone(cfg)
+    if name == "qwen-vl":
+        from resvla.nn.qwen import QwenBackbone
+
+        return QwenBackbone(cfg)
+    raise ValueError(f"unknown backbone {name!r}")
