@@ -1,0 +1,68 @@
+"""`tiny`: a backbone that trains from scratch on a CPU in minutes.
+
+Images: a few stride-2 convolutions turn each camera into a grid of patch tokens
+(96 px → 6×6). Text: words hashed into a learned embedding table, so there is
+no tokenizer or vocabulary file to ship (collisions are rare at 2048 buckets for
+instruction-sized vocabularies, and harmless: they only share an embedding).
+"""
+
+from __future__ import annotations
+
+import re
+import zlib
+
+import torch
+from torch import nn
+
+from resvla.nn.backbone import Backbone, Condition
+
+
+def hash_tokenize(texts: list[str], vocab_size: int, max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lower-cased words → ids in [1, vocab_size) (0 is padding), and a validity mask."""
+    ids = torch.zeros(len(texts), max_len, dtype=torch.long)
+    for i, text in enumerate(texts):
+        words = re.findall(r"[a-z0-9]+", text.lower())[:max_len]
+        for j, word in enumerate(words):
+            ids[i, j] = zlib.crc32(word.encode()) % (vocab_size - 1) + 1
+    return ids, ids != 0
+
+
+def _conv_out(n: int, layers: int) -> int:
+    for _ in range(layers):
+        n = (n + 1) // 2  # kernel 3, stride 2, padding 1
+    return n
+
+
+class TinyBackbone(Backbone):
+    def __init__(self, cfg):
+        super().__init__()
+        tcfg = cfg.backbone.tiny
+        self.width = w = cfg.backbone.width
+        self.vocab_size, self.max_text_tokens = tcfg.vocab_size, tcfg.max_text_tokens
+        self.image_keys = tuple(cfg.image_keys)
+        chans = (3, *tcfg.conv_channels, w)
+        layers = []
+        for cin, cout in zip(chans[:-1], chans[1:]):
+            layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8 if cout % 8 == 0 else 1, cout), nn.GELU()]
+        self.encoder = nn.Sequential(*layers[:-2])  # no norm/activation after the last conv
+        h, wd = (_conv_out(s, len(chans) - 1) for s in cfg.image_size)
+        self.image_pos = nn.Parameter(torch.randn(1, h * wd, w) * 0.02)
+        self.camera_embed = nn.Parameter(torch.randn(max(len(self.image_keys), 1), w) * 0.02)
+        self.text_embed = nn.Embedding(tcfg.vocab_size, w)
+        self.text_pos = nn.Parameter(torch.randn(1, tcfg.max_text_tokens, w) * 0.02)
+        self.norm = nn.LayerNorm(w)
+
+    def forward(self, images, text, state, features=None):
+        device = self.text_pos.device
+        tokens, masks = [], []
+        for i, key in enumerate(self.image_keys):
+            x = self.encoder(images[key] * 2 - 1)  # [0, 1] → [-1, 1]
+            x = x.flatten(2).transpose(1, 2) + self.image_pos + self.camera_embed[i]
+            tokens.append(x)
+            masks.append(torch.ones(x.shape[:2], dtype=torch.bool, device=device))
+        ids, mask = hash_tokenize(text, self.vocab_size, self.max_text_tokens)
+        ids, mask = ids.to(device), mask.to(device)
+        mask[:, 0] = True  # an empty instruction still yields one (padding) token: attention needs one key
+        tokens.append(self.text_embed(ids) + self.text_pos)
+        masks.append(mask)
+        return Condition(self.norm(torch.cat(tokens, 1)), torch.cat(masks, 1))
