@@ -60,18 +60,17 @@ class Policy(nn.Module):
 
     def _encode(self, batch: dict):
         cfg = self.config
+        features = {k[len(FEATURE_PREFIX):]: v.to(self.device) for k, v in batch.items() if k.startswith(FEATURE_PREFIX)}
         images = {}
         for key in cfg.image_keys:
-            if key not in batch and FEATURE_PREFIX + key.rsplit(".", 1)[-1] not in batch and not any(
-                k.startswith(FEATURE_PREFIX) for k in batch
-            ):
-                raise UserError(f"observation lacks {key!r}; it has {sorted(k for k in batch if k != TASK)}")
             if key in batch:
                 img = batch[key].to(self.device, torch.float32)
                 if tuple(img.shape[-2:]) != tuple(cfg.image_size):
                     img = F.interpolate(img, size=tuple(cfg.image_size), mode="bilinear", antialias=True,
                                         align_corners=False)
                 images[key] = img
+            elif not features:  # cached frozen features stand in for the images
+                raise UserError(f"observation lacks {key!r}; it has {sorted(k for k in batch if k != TASK)}")
         state = None
         if cfg.state_dim:
             if STATE not in batch:
@@ -80,9 +79,9 @@ class Policy(nn.Module):
             if state.shape[-1] != cfg.state_dim:
                 raise UserError(f"{STATE} has {state.shape[-1]} values, the policy expects {cfg.state_dim}")
             state = self.normalizer.normalize(STATE, state)
-        text = list(batch.get(TASK, [""] * len(next(iter(images.values())) if images else state)))
-        features = {k[len(FEATURE_PREFIX):]: v.to(self.device) for k, v in batch.items() if k.startswith(FEATURE_PREFIX)}
-        cond = self.backbone(images, text, state, features=features or None)
+        if TASK not in batch:
+            raise UserError(f"observation lacks the instruction {TASK!r}")
+        cond = self.backbone(images, list(batch[TASK]), state, features=features or None)
         return cond, state
 
     def _anchor(self, cond, state):
@@ -187,7 +186,7 @@ class Policy(nn.Module):
     @torch.no_grad()
     def select_action(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
         """(B, D): the next action; re-plans a chunk every `n_action_steps` calls."""
-        B = len(batch[STATE]) if STATE in batch else len(batch[TASK])
+        B = len(batch[TASK])
         if self._queue is None or self._queue.shape[1] == 0 or self._queue.shape[0] != B:
             self._queue = self.sample(batch, generator=generator)[:, : self.config.n_action_steps]
         action, self._queue = self._queue[:, 0], self._queue[:, 1:]
