@@ -134,6 +134,9 @@ def load_keymap(name_or_path: str) -> KeyMap:
     keymap = load_json(KeyMap, path)
     if keymap.name == "custom":
         keymap.name = path.stem
+    for what, keys in (("images", keymap.images or []), ("state", keymap.state)):
+        if not isinstance(keys, list) or not all(isinstance(k, str) and k for k in keys):
+            raise ConfigError(f"key map {path}: `{what}` must be a list of key names, got {keys!r}")
     if not keymap.state:
         raise ConfigError(f"key map {path}: `state` must name at least one key")
     return keymap
