@@ -1,0 +1,730 @@
+"""LeRobotDataset v3.0 on disk: a writer and a reader, compatible with real LeRobot 0.6.1.
+
+Layout (see docs/dataset_format.md):
+  meta/info.json, meta/stats.json, meta/tasks.parquet, meta/episodes/chunk-000/file-000.parquet,
+  data/chunk-XXX/file-YYY.parquet (one row group per episode), videos/<camera>/chunk-XXX/file-YYY.mp4.
+
+The writer builds everything in a hidden sibling directory and renames it onto `root` in
+`finalize()`, so a crash at any moment never leaves a half-written dataset at `root`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import subprocess
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+from PIL import Image
+
+from resvla.data import stats as st
+from resvla.errors import UserError
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000
+DATA_FILES_SIZE_IN_MB = 100
+VIDEO_FILES_SIZE_IN_MB = 200
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+INFO_PATH, STATS_PATH, TASKS_PATH = "meta/info.json", "meta/stats.json", "meta/tasks.parquet"
+
+# Appended after the user's features, in this order, by LeRobot.
+DEFAULT_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+CAMERA_DTYPES = ("image", "video")
+IMAGE_ARROW_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])  # datasets.Image()
+
+# LeRobot's default RGB encoder (libsvtav1), recorded in info.json like LeRobot does.
+VIDEO_ENCODER = {"g": 2, "crf": 30, "preset": 12, "fast_decode": 0}
+
+
+def _is_camera(ft: dict) -> bool:
+    return ft["dtype"] in CAMERA_DTYPES
+
+
+def _arrow_type(ft: dict) -> pa.DataType:
+    """Arrow column type LeRobot (through HF datasets) writes for a non-video feature."""
+    if ft["dtype"] == "image":
+        return IMAGE_ARROW_TYPE
+    base = pa.from_numpy_dtype(np.dtype(ft["dtype"]))
+    shape = tuple(ft["shape"])
+    if shape == (1,):
+        return base
+    if len(shape) == 1:
+        return pa.list_(base, shape[0])  # fixed_size_list
+    raise UserError(f"feature shape {list(shape)} is not supported (vectors and images only)")
+
+
+def _hf_feature(ft: dict) -> dict:
+    """The `datasets.Features.to_dict()` entry for a feature (the "huggingface" schema metadata)."""
+    if ft["dtype"] == "image":
+        return {"_type": "Image"}
+    value = {"dtype": ft["dtype"], "_type": "Value"}
+    if tuple(ft["shape"]) == (1,):
+        return value
+    return {"feature": value, "length": int(ft["shape"][0]), "_type": "List"}
+
+
+def _png_bytes(img: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG", compress_level=1)  # LeRobot's compress_level
+    return buf.getvalue()
+
+
+def _decode_png(data: bytes) -> np.ndarray:
+    with Image.open(io.BytesIO(data)) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+def _write_json(obj, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(obj, f, indent=4, ensure_ascii=False)  # as LeRobot's write_json
+
+
+# --------------------------------------------------------------------------- video (ffmpeg)
+
+
+def _ffmpeg() -> str:
+    try:
+        import imageio_ffmpeg
+    except ImportError as e:
+        raise UserError("video datasets need imageio-ffmpeg: pip install imageio-ffmpeg") from e
+    return imageio_ffmpeg.get_ffmpeg_exe()
+
+
+def _run_ffmpeg(args: list[str], stdin: bytes | None = None) -> bytes:
+    env = {**os.environ, "SVT_LOG": "1"}  # SVT-AV1 prints a banner otherwise
+    proc = subprocess.run(
+        [_ffmpeg(), "-hide_banner", "-loglevel", "error", "-nostdin" if stdin is None else "-y", *args],
+        input=stdin,
+        capture_output=True,
+        env=env,
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"ffmpeg failed: {proc.stderr.decode(errors='replace')[-2000:]}")
+    return proc.stdout
+
+
+def encode_video(frames: np.ndarray, path: Path, fps: int) -> None:
+    """(T, H, W, 3) uint8 → AV1 (libsvtav1) yuv420p mp4, LeRobot's default encoder settings."""
+    t, h, w, _ = frames.shape
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _run_ffmpeg(
+        ["-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}", "-r", str(fps), "-i", "-",
+         "-c:v", "libsvtav1", "-g", str(VIDEO_ENCODER["g"]), "-crf", str(VIDEO_ENCODER["crf"]),
+         "-preset", str(VIDEO_ENCODER["preset"]),
+         "-svtav1-params", f"fast-decode={VIDEO_ENCODER['fast_decode']}",
+         "-pix_fmt", "yuv420p", "-movflags", "+faststart", str(path)],
+        stdin=np.ascontiguousarray(frames, dtype=np.uint8).tobytes(),
+    )
+
+
+def concat_videos(parts: list[Path], out: Path) -> None:
+    """Join same-codec mp4 files back to back without re-encoding."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if len(parts) == 1:
+        shutil.copyfile(parts[0], out)
+        return
+    listing = out.with_suffix(".txt")
+    listing.write_text("".join(f"file '{p.resolve()}'\n" for p in parts))
+    try:
+        _run_ffmpeg(["-y", "-f", "concat", "-safe", "0", "-i", str(listing), "-c", "copy",
+                     "-movflags", "+faststart", str(out)])
+    finally:
+        listing.unlink()
+
+
+def decode_video(path: Path, height: int, width: int, start_s: float = 0.0,
+                 num_frames: int | None = None) -> np.ndarray:
+    """Frames of an mp4 as (n, H, W, 3) uint8, from `start_s` on (all, or `num_frames`)."""
+    args = ["-ss", f"{start_s:.6f}"] if start_s > 0 else []
+    args += ["-i", str(path), "-map", "0:v:0", "-fps_mode", "passthrough"]
+    if num_frames is not None:
+        args += ["-frames:v", str(num_frames)]
+    raw = _run_ffmpeg([*args, "-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
+    return np.frombuffer(raw, np.uint8).reshape(-1, height, width, 3)
+
+
+# --------------------------------------------------------------------------- writer
+
+
+def _full_features(features: dict, video: bool) -> dict:
+    if not features:
+        raise UserError("a dataset needs at least one feature")
+    out: dict[str, dict] = {}
+    for key, ft in features.items():
+        if key in DEFAULT_FEATURES:
+            raise UserError(f"feature {key!r} is added automatically; do not declare it")
+        if "dtype" not in ft or "shape" not in ft:
+            raise UserError(f"feature {key!r} needs 'dtype' and 'shape', got {ft}")
+        ft = {"dtype": ft["dtype"], "shape": [int(s) for s in ft["shape"]], "names": ft.get("names")}
+        if _is_camera(ft):
+            if len(ft["shape"]) != 3 or ft["shape"][2] != 3:
+                raise UserError(f"camera {key!r} must have shape [H, W, 3], got {ft['shape']}")
+            ft["dtype"] = "video" if video else "image"
+            ft["names"] = ft["names"] or ["height", "width", "channels"]
+        else:
+            _arrow_type(ft)  # rejects unsupported shapes / dtypes early
+        out[key] = ft
+    out.update({k: dict(v) for k, v in DEFAULT_FEATURES.items()})
+    return out
+
+
+class DatasetWriter:
+    """Write episodes into a LeRobotDataset v3.0 at `root` (replaced atomically by `finalize`).
+
+    `features` is LeRobot's feature dict for your own features, e.g.
+    {"observation.state": {"dtype": "float32", "shape": [4], "names": [...]},
+     "observation.images.cam": {"dtype": "image", "shape": [96, 96, 3]}, "action": {...}};
+    the 5 default features (timestamp, frame_index, episode_index, index, task_index) are added.
+    With `video=True` cameras are stored as AV1 mp4 files instead of PNGs inside the parquet.
+    `extra_info` entries are merged into meta/info.json (LeRobot ignores unknown keys).
+    """
+
+    def __init__(self, root, fps: int, robot_type: str | None, features: dict, video: bool = False,
+                 extra_info: dict | None = None, *, chunks_size: int = CHUNKS_SIZE,
+                 data_files_size_in_mb: float = DATA_FILES_SIZE_IN_MB,
+                 video_files_size_in_mb: float = VIDEO_FILES_SIZE_IN_MB):
+        self.root = Path(root)
+        if self.root.exists() and not (self.root / INFO_PATH).exists() and any(self.root.iterdir()):
+            raise UserError(f"{self.root} exists and is not a LeRobot dataset; refusing to replace it")
+        if int(fps) <= 0:
+            raise UserError(f"fps must be positive, got {fps}")
+        self.fps, self.robot_type, self.video = int(fps), robot_type, bool(video)
+        self.features = _full_features(features, self.video)
+        self.user_keys = list(features)
+        self.camera_keys = [k for k in self.user_keys if _is_camera(self.features[k])]
+        self.extra_info = dict(extra_info or {})
+        self.chunks_size = int(chunks_size)
+        self.data_mb, self.video_mb = data_files_size_in_mb, video_files_size_in_mb
+
+        self.root.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.root.parent / f".{self.root.name}.partial-{uuid.uuid4().hex[:8]}"
+        self._tmp.mkdir()
+        self._columns = {k: self.features[k] for k in self.features if self.features[k]["dtype"] != "video"}
+        self._schema = pa.schema(
+            [pa.field(k, _arrow_type(ft)) for k, ft in self._columns.items()],
+            metadata={"huggingface": json.dumps(
+                {"info": {"features": {k: _hf_feature(ft) for k, ft in self._columns.items()}}})},
+        )
+        self._tasks: dict[str, int] = {}
+        self._episodes: list[dict] = []
+        self._numeric: dict[str, list[np.ndarray]] = {
+            k: [] for k, ft in self.features.items() if not _is_camera(ft)}
+        self._pixel_hist = {k: np.zeros((3, 256), np.int64) for k in self.camera_keys}
+        self._pixel_frames = dict.fromkeys(self.camera_keys, 0)
+        self._file = (0, 0)  # (chunk, file) of the data file being written
+        self._file_bytes = 0
+        self._pq: pq.ParquetWriter | None = None
+        self._video_parts: dict[str, list[tuple[Path, float]]] = {k: [] for k in self.camera_keys}
+        self._total_frames = 0
+        self._done = False
+
+    # -- episodes
+
+    def _check_frames(self, frames: dict) -> int:
+        missing = [k for k in self.user_keys if k not in frames]
+        extra = [k for k in frames if k not in self.user_keys]
+        if missing or extra:
+            raise UserError(f"episode features do not match the dataset: missing {missing}, unexpected {extra}")
+        lengths = {k: len(frames[k]) for k in self.user_keys}
+        if len(set(lengths.values())) != 1:
+            raise UserError(f"episode features have different lengths: {lengths}")
+        length = next(iter(lengths.values()))
+        if length == 0:
+            raise UserError("an episode needs at least one frame")
+        for k in self.user_keys:
+            ft, arr = self.features[k], np.asarray(frames[k])
+            want = (length, *ft["shape"]) if tuple(ft["shape"]) != (1,) else None
+            if want is not None and arr.shape != want:
+                raise UserError(f"feature {k!r}: expected shape {want}, got {arr.shape}")
+            if want is None and arr.reshape(length, -1).shape[1] != 1:
+                raise UserError(f"feature {k!r}: expected one value per frame, got shape {arr.shape}")
+            if _is_camera(ft) and arr.dtype != np.uint8:
+                raise UserError(f"camera {k!r}: expected uint8 images, got {arr.dtype}")
+        return length
+
+    def add_episode(self, frames: dict[str, np.ndarray], task: str) -> None:
+        """Append one episode: arrays (T, ...) per feature (images uint8 (T, H, W, 3)), one task string."""
+        if self._done:
+            raise RuntimeError("add_episode after finalize")
+        if not isinstance(task, str) or not task:
+            raise UserError(f"an episode needs a non-empty task string, got {task!r}")
+        length = self._check_frames(frames)
+        ep = len(self._episodes)
+        task_index = self._tasks.setdefault(task, len(self._tasks))
+        start = self._total_frames
+
+        values: dict[str, np.ndarray] = {}
+        for k in self.user_keys:
+            ft = self.features[k]
+            arr = np.asarray(frames[k])
+            if not _is_camera(ft):
+                arr = arr.astype(ft["dtype"], copy=False)
+                if tuple(ft["shape"]) == (1,):
+                    arr = arr.reshape(length)
+            values[k] = arr
+        frame_index = np.arange(length, dtype=np.int64)
+        values["timestamp"] = (frame_index / self.fps).astype(np.float32)
+        values["frame_index"] = frame_index
+        values["episode_index"] = np.full(length, ep, np.int64)
+        values["index"] = np.arange(start, start + length, dtype=np.int64)
+        values["task_index"] = np.full(length, task_index, np.int64)
+
+        ep_stats = {}
+        for k, ft in self.features.items():
+            if _is_camera(ft):
+                sampled = values[k][st.sample_indices(length)]
+                hist = st.pixel_histogram(sampled)
+                self._pixel_hist[k] += hist
+                self._pixel_frames[k] += len(sampled)
+                ep_stats[k] = st.histogram_stats(hist, len(sampled))
+            else:
+                self._numeric[k].append(values[k])
+                ep_stats[k] = st.vector_stats(values[k])
+
+        data_meta = self._write_data(values, length)
+        video_meta = {}
+        for k in self.camera_keys:
+            if self.video:
+                part = self._tmp / "staging" / k / f"episode-{ep:06d}.mp4"
+                encode_video(values[k], part, self.fps)
+                self._video_parts[k].append((part, length / self.fps))
+
+        row = {"episode_index": ep, "tasks": [task], "length": length, **data_meta, **video_meta}
+        for k, s in ep_stats.items():
+            for name, v in s.items():
+                row[f"stats/{k}/{name}"] = np.asarray(v).tolist()
+        self._episodes.append(row)
+        self._total_frames += length
+
+    def _write_data(self, values: dict, length: int) -> dict:
+        arrays = []
+        for k, ft in self._columns.items():
+            if ft["dtype"] == "image":
+                pngs = [_png_bytes(img) for img in values[k]]
+                names = [f"frame-{i:06d}.png" for i in range(length)]
+                arrays.append(pa.StructArray.from_arrays(
+                    [pa.array(pngs, pa.binary()), pa.array(names, pa.string())], fields=list(IMAGE_ARROW_TYPE)))
+            elif tuple(ft["shape"]) == (1,):
+                arrays.append(pa.array(values[k], _arrow_type(ft)))
+            else:
+                flat = pa.array(np.ascontiguousarray(values[k]).reshape(-1))
+                arrays.append(pa.FixedSizeListArray.from_arrays(flat, ft["shape"][0]))
+        table = pa.Table.from_arrays(arrays, schema=self._schema)
+
+        # Roll over to a new file when this episode would push the current one past the limit.
+        if self._pq is not None and self._file_bytes + table.nbytes >= self.data_mb * 1024**2:
+            self._pq.close()
+            self._pq = None
+            chunk, file = self._file
+            self._file = (chunk + 1, 0) if file == self.chunks_size - 1 else (chunk, file + 1)
+            self._file_bytes = 0
+        chunk, file = self._file
+        if self._pq is None:
+            path = self._tmp / DATA_PATH.format(chunk_index=chunk, file_index=file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._pq = pq.ParquetWriter(path, self._schema, compression="snappy", use_dictionary=True)
+        self._pq.write_table(table)  # one row group per episode
+        self._file_bytes += table.nbytes
+        return {"data/chunk_index": chunk, "data/file_index": file,
+                "dataset_from_index": self._total_frames, "dataset_to_index": self._total_frames + length}
+
+    # -- finishing
+
+    def _finish_videos(self) -> None:
+        """Concatenate the per-episode mp4s of each camera into files of ≤ video_files_size_in_mb."""
+        for k in self.camera_keys:
+            groups: list[list[int]] = []
+            size = 0.0
+            for ep, (part, _) in enumerate(self._video_parts[k]):
+                mb = part.stat().st_size / 1024**2
+                if not groups or size + mb >= self.video_mb:
+                    groups.append([])
+                    size = 0.0
+                groups[-1].append(ep)
+                size += mb
+            chunk = file = 0
+            for gi, group in enumerate(groups):
+                if gi > 0:
+                    chunk, file = (chunk + 1, 0) if file == self.chunks_size - 1 else (chunk, file + 1)
+                out = self._tmp / VIDEO_PATH.format(video_key=k, chunk_index=chunk, file_index=file)
+                concat_videos([self._video_parts[k][ep][0] for ep in group], out)
+                t = 0.0
+                for ep in group:
+                    dur = self._video_parts[k][ep][1]
+                    row = self._episodes[ep]
+                    row[f"videos/{k}/chunk_index"] = chunk
+                    row[f"videos/{k}/file_index"] = file
+                    row[f"videos/{k}/from_timestamp"] = t
+                    row[f"videos/{k}/to_timestamp"] = t + dur
+                    t += dur
+            first = self._tmp / VIDEO_PATH.format(video_key=k, chunk_index=0, file_index=0)
+            self.features[k]["info"] = self._video_info(k, first)
+        shutil.rmtree(self._tmp / "staging", ignore_errors=True)
+
+    def _video_info(self, key: str, path: Path) -> dict:
+        h, w, c = self.features[key]["shape"]
+        return {
+            "video.height": h, "video.width": w, "video.codec": "av1", "video.pix_fmt": "yuv420p",
+            "video.fps": self.fps, "video.channels": c, "has_audio": False,
+            "video.g": VIDEO_ENCODER["g"], "video.crf": VIDEO_ENCODER["crf"],
+            "video.preset": VIDEO_ENCODER["preset"], "video.fast_decode": VIDEO_ENCODER["fast_decode"],
+            # LeRobot only accepts "pyav" here; we encode with the same libsvtav1 through ffmpeg.
+            "video.video_backend": "pyav", "video.extra_options": {}, "is_depth_map": False,
+        }
+
+    def _dataset_stats(self) -> dict:
+        out = {}
+        for k, ft in self.features.items():
+            if _is_camera(ft):
+                out[k] = st.histogram_stats(self._pixel_hist[k], self._pixel_frames[k])
+            else:
+                out[k] = st.vector_stats(np.concatenate(self._numeric[k]))
+        return out
+
+    def _write_meta(self) -> None:
+        meta_cols = {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
+        rows = [{**row, **meta_cols} for row in self._episodes]
+        table = pa.Table.from_pydict({k: [r[k] for r in rows] for k in rows[0]})
+        path = self._tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, path, compression="snappy")
+
+        # The task string must be the pandas index: LeRobot maps task_index → string through it.
+        tasks = sorted(self._tasks, key=self._tasks.get)
+        pd.DataFrame({"task_index": [self._tasks[t] for t in tasks]},
+                     index=pd.Index(tasks, name="task")).to_parquet(self._tmp / TASKS_PATH)
+
+        _write_json(st.to_json(self._dataset_stats()), self._tmp / STATS_PATH)
+        n = len(self._episodes)
+        info = {
+            "codebase_version": CODEBASE_VERSION, "fps": self.fps, "features": self.features,
+            "total_episodes": n, "total_frames": self._total_frames, "total_tasks": len(self._tasks),
+            "chunks_size": self.chunks_size, "data_files_size_in_mb": self.data_mb,
+            "video_files_size_in_mb": self.video_mb, "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if self.video else None, "robot_type": self.robot_type,
+            "splits": {"train": f"0:{n}"},
+        }
+        for k, v in self.extra_info.items():
+            info.setdefault(k, v)
+        _write_json(info, self._tmp / INFO_PATH)
+
+    def finalize(self) -> Path:
+        """Write the metadata and move the finished dataset onto `root` (replacing an old one)."""
+        if self._done:
+            return self.root
+        if not self._episodes:
+            self.abort()
+            raise UserError("no episodes were added; nothing to write")
+        if self._pq is not None:
+            self._pq.close()
+            self._pq = None
+        if self.video:
+            self._finish_videos()
+        self._write_meta()
+        if self.root.exists():  # swap: old → trash, new → root, drop trash
+            trash = self.root.parent / f".{self.root.name}.old-{uuid.uuid4().hex[:8]}"
+            os.replace(self.root, trash)
+            os.replace(self._tmp, self.root)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(self._tmp, self.root)
+        self._done = True
+        return self.root
+
+    def abort(self) -> None:
+        """Drop everything written so far; `root` is left as it was."""
+        if self._pq is not None:
+            self._pq.close()
+            self._pq = None
+        shutil.rmtree(self._tmp, ignore_errors=True)
+        self._done = True
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.finalize()
+        else:
+            self.abort()
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self._episodes)
+
+    @property
+    def num_frames(self) -> int:
+        return self._total_frames
+
+
+# --------------------------------------------------------------------------- reader
+
+
+@dataclass
+class Episode:
+    index: int
+    length: int
+    tasks: list[str]
+    from_index: int  # global frame index of the first frame
+    to_index: int  # exclusive
+    videos: dict[str, tuple[Path, float]] = field(default_factory=dict)  # camera → (mp4, from_timestamp)
+
+    @property
+    def task(self) -> str:
+        return self.tasks[0]
+
+
+def _list_to_numpy(col: pa.ChunkedArray | pa.Array, key: str) -> np.ndarray:
+    """A fixed_size_list / list column → (N, D) numpy (list columns must have one length)."""
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if pa.types.is_fixed_size_list(arr.type):
+        return np.asarray(arr.flatten()).reshape(len(arr), arr.type.list_size)
+    lengths = np.asarray(arr.value_lengths())
+    if len(lengths) and (lengths != lengths[0]).any():
+        raise UserError(f"feature {key!r} has vectors of different lengths")
+    return np.asarray(arr.flatten()).reshape(len(arr), int(lengths[0]) if len(lengths) else 0)
+
+
+class StoredDataset:
+    """Read access to a LeRobotDataset v3.0: metadata eagerly, frame data on demand.
+
+    `column(key)` gives a numeric feature for all frames as numpy (cached); `image(key, i)`
+    decodes one frame lazily (PNG row groups and video episodes are cached); `images(key)` decodes
+    a whole camera at once (fast path for caching a small dataset in memory).
+    """
+
+    def __init__(self, root: Path, info: dict, tasks: list[str], episodes: list[Episode],
+                 stats: dict | None, data_files: list[Path]):
+        self.root, self.info, self.tasks, self.episodes, self.stats = root, info, tasks, episodes, stats
+        self.features: dict = info["features"]
+        self.fps: int = int(info["fps"])
+        self.robot_type = info.get("robot_type")
+        self.data_files = data_files
+        self._pq_files = [pq.ParquetFile(p) for p in data_files]
+        # Global frame index → (data file, row group, row) for lazy image reads.
+        self._file_starts = np.cumsum([0] + [f.metadata.num_rows for f in self._pq_files])
+        self._rg_starts = [np.cumsum([0] + [f.metadata.row_group(i).num_rows for i in range(f.num_row_groups)])
+                           for f in self._pq_files]
+        self.num_frames = int(self._file_starts[-1])
+        self._columns: dict[str, np.ndarray] = {}
+        self._cache: OrderedDict = OrderedDict()
+        self._frame_episode = np.repeat(np.arange(len(episodes)), [e.length for e in episodes])
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def camera_keys(self) -> list[str]:
+        return [k for k, ft in self.features.items() if _is_camera(ft)]
+
+    def episode_of(self, index: int) -> Episode:
+        return self.episodes[int(self._frame_episode[index])]
+
+    def column(self, key: str) -> np.ndarray:
+        """All frames of a numeric feature: (N,) for scalars, (N, D) for vectors."""
+        if key not in self.features or _is_camera(self.features[key]):
+            raise UserError(f"{key!r} is not a numeric feature of {self.root}; "
+                            f"features: {sorted(self.features)}")
+        if key not in self._columns:
+            parts = []
+            for f in self._pq_files:
+                col = f.read(columns=[key]).column(0)
+                t = col.type
+                if pa.types.is_list(t) or pa.types.is_fixed_size_list(t) or pa.types.is_large_list(t):
+                    parts.append(_list_to_numpy(col, key))
+                else:
+                    parts.append(col.to_numpy())
+            out = np.concatenate(parts) if parts else np.zeros(0)
+            if tuple(self.features[key]["shape"]) != (1,) and out.ndim == 1:
+                out = out.reshape(len(out), -1)
+            self._columns[key] = out
+        return self._columns[key]
+
+    def _cached(self, key, load):
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        value = self._cache[key] = load()
+        if len(self._cache) > 16:
+            self._cache.popitem(last=False)
+        return value
+
+    def _png_cell(self, key: str, index: int) -> bytes:
+        fi = int(np.searchsorted(self._file_starts, index, side="right") - 1)
+        row = index - int(self._file_starts[fi])
+        rg = int(np.searchsorted(self._rg_starts[fi], row, side="right") - 1)
+        table = self._cached((key, fi, rg), lambda: self._pq_files[fi].read_row_group(rg, columns=[key]))
+        cell = table.column(0)[row - int(self._rg_starts[fi][rg])].as_py()
+        if cell is None or (cell.get("bytes") is None and not cell.get("path")):
+            raise UserError(f"frame {index} of {key!r} has no image in {self.data_files[fi]}")
+        if cell.get("bytes") is None:  # a path-only cell refers to a file in the dataset folder
+            return (self.root / cell["path"]).read_bytes()
+        return cell["bytes"]
+
+    def _video_episode(self, key: str, ep: Episode) -> np.ndarray:
+        h, w, _ = self.features[key]["shape"]
+        path, start = ep.videos[key]
+        return self._cached((key, "ep", ep.index),
+                            lambda: decode_video(path, h, w, start_s=start, num_frames=ep.length))
+
+    def image(self, key: str, index: int) -> np.ndarray:
+        """One frame of a camera as uint8 (H, W, 3)."""
+        ft = self.features.get(key)
+        if ft is None or not _is_camera(ft):
+            raise UserError(f"{key!r} is not a camera of {self.root}; cameras: {self.camera_keys}")
+        if ft["dtype"] == "image":
+            return _decode_png(self._png_cell(key, index))
+        ep = self.episode_of(index)
+        frames = self._video_episode(key, ep)
+        return frames[min(index - ep.from_index, len(frames) - 1)]
+
+    def images(self, key: str) -> np.ndarray:
+        """All frames of a camera as one (N, H, W, 3) uint8 array."""
+        ft = self.features.get(key)
+        if ft is None or not _is_camera(ft):
+            raise UserError(f"{key!r} is not a camera of {self.root}; cameras: {self.camera_keys}")
+        h, w, c = ft["shape"]
+        out = np.empty((self.num_frames, h, w, c), np.uint8)
+        if ft["dtype"] == "image":
+            i = 0
+            for f in self._pq_files:
+                for rg in range(f.num_row_groups):
+                    for cell in f.read_row_group(rg, columns=[key]).column(0).to_pylist():
+                        out[i] = _decode_png(cell["bytes"]) if cell["bytes"] is not None else \
+                            _decode_png((self.root / cell["path"]).read_bytes())
+                        i += 1
+            return out
+        decoded: dict[Path, np.ndarray] = {}  # decode each mp4 once, then slice episodes out of it
+        for ep in self.episodes:
+            path, start = ep.videos[key]
+            if path not in decoded:
+                decoded[path] = decode_video(path, h, w)
+            first = int(round(start * self.fps))
+            frames = decoded[path][first:first + ep.length]
+            if len(frames) < ep.length:
+                raise UserError(f"{path} has fewer frames than episode {ep.index} needs")
+            out[ep.from_index:ep.to_index] = frames
+        return out
+
+    def frame(self, index: int) -> dict:
+        """One frame: numeric features, decoded cameras and the task string."""
+        if not 0 <= index < self.num_frames:
+            raise IndexError(index)
+        out = {k: self.column(k)[index] for k, ft in self.features.items() if not _is_camera(ft)}
+        out.update({k: self.image(k, index) for k in self.camera_keys})
+        out["task"] = self.tasks[int(out["task_index"])]
+        return out
+
+
+def _read_tasks(path: Path) -> list[str]:
+    df = pd.read_parquet(path)
+    if "task" in df.columns:  # tolerated: task as an ordinary column
+        strings = df["task"].tolist()
+    else:
+        strings = [str(t) for t in df.index]
+    order = np.argsort(df["task_index"].to_numpy())
+    return [strings[i] for i in order]
+
+
+def read_dataset(root) -> StoredDataset:
+    """Open a LeRobotDataset v3.0 written by us or by LeRobot; UserError if missing or broken."""
+    root = Path(root)
+    if not root.exists():
+        raise UserError(f"no dataset at {root} (the folder does not exist)")
+    info_path = root / INFO_PATH
+    if not info_path.exists():
+        raise UserError(f"{root} is not a LeRobot dataset: {INFO_PATH} is missing")
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, ValueError) as e:
+        raise UserError(f"{info_path} is not valid JSON: {e}") from e
+    version = info.get("codebase_version")
+    if version != CODEBASE_VERSION:
+        raise UserError(f"{root} is a LeRobot {version} dataset; only {CODEBASE_VERSION} is supported "
+                        "(convert it with lerobot's convert_dataset_v21_to_v30)")
+    for key in ("fps", "features"):
+        if key not in info:
+            raise UserError(f"{info_path} has no {key!r}")
+    try:
+        return _open(root, info)
+    except UserError:
+        raise
+    except (OSError, pa.ArrowException, KeyError, ValueError) as e:
+        raise UserError(f"{root} is incomplete or corrupt: {type(e).__name__}: {e}") from e
+
+
+def _open(root: Path, info: dict) -> StoredDataset:
+    for rel in (TASKS_PATH,):
+        if not (root / rel).exists():
+            raise UserError(f"{root} is incomplete: {rel} is missing")
+    tasks = _read_tasks(root / TASKS_PATH)
+
+    ep_files = sorted((root / "meta/episodes").glob("*/*.parquet"))
+    if not ep_files:
+        raise UserError(f"{root} is incomplete: no meta/episodes/*/*.parquet")
+    ep_tables = []
+    for p in ep_files:
+        f = pq.ParquetFile(p)
+        keep = [n for n in f.schema_arrow.names if not n.startswith("stats/")]
+        ep_tables.append(f.read(columns=keep).to_pylist())
+    rows = sorted((r for t in ep_tables for r in t), key=lambda r: r["episode_index"])
+
+    video_path = info.get("video_path") or VIDEO_PATH
+    video_keys = [k for k, ft in info["features"].items() if ft.get("dtype") == "video"]
+    episodes = []
+    for r in rows:
+        videos = {}
+        for k in video_keys:
+            path = root / video_path.format(video_key=k, chunk_index=r[f"videos/{k}/chunk_index"],
+                                            file_index=r[f"videos/{k}/file_index"])
+            if not path.exists():
+                raise UserError(f"{root} is incomplete: {path.relative_to(root)} is missing")
+            videos[k] = (path, float(r[f"videos/{k}/from_timestamp"]))
+        ep_tasks = list(r.get("tasks") or [])
+        episodes.append(Episode(int(r["episode_index"]), int(r["length"]), ep_tasks,
+                                int(r["dataset_from_index"]), int(r["dataset_to_index"]), videos))
+
+    data_files = sorted((root / "data").glob("*/*.parquet"))
+    if not data_files:
+        raise UserError(f"{root} is incomplete: no data/*/*.parquet")
+    stats = None
+    if (root / STATS_PATH).exists():
+        stats = st.from_json(json.loads((root / STATS_PATH).read_text()))
+    ds = StoredDataset(root, info, tasks, episodes, stats, data_files)
+
+    expected = sum(e.length for e in episodes)
+    if ds.num_frames != expected or info.get("total_frames", expected) != expected:
+        raise UserError(f"{root} is incomplete: data has {ds.num_frames} frames, episodes list {expected}, "
+                        f"info.json says {info.get('total_frames')}")
+    pos = 0
+    for e in episodes:
+        if e.from_index != pos or e.to_index - e.from_index != e.length:
+            raise UserError(f"{root}: episode {e.index} covers frames {e.from_index}:{e.to_index}, "
+                            f"expected {pos}:{pos + e.length}")
+        if not e.tasks:  # older conversions: take the task from the frames
+            e.tasks = [tasks[int(ds.column("task_index")[e.from_index])]]
+        pos += e.length
+    return ds
+
+
+__all__ = ["DatasetWriter", "StoredDataset", "Episode", "read_dataset", "encode_video", "decode_video",
+           "DEFAULT_FEATURES", "CODEBASE_VERSION"]
