@@ -1,0 +1,261 @@
+"""Training checkpoints: atomic on disk, exact on resume, no pickle on the load path.
+
+    RUN_DIR/checkpoints/000500/config.json          the policy (`Policy.save_pretrained`):
+    RUN_DIR/checkpoints/000500/model.safetensors    EMA weights when EMA is on, stats inside
+    RUN_DIR/checkpoints/000500/training/...         what a resume needs besides the policy
+    RUN_DIR/checkpoints/last -> 000500              pointer (a relative symlink) to the newest
+    RUN_DIR/config.json, RUN_DIR/model.safetensors  symlinks through `last`, so RUN_DIR itself
+                                                    loads as a policy (`resvla eval --policy RUN_DIR`)
+
+A checkpoint is written into `checkpoints/.tmp-<step>`, every file fsynced, then
+renamed into place and only then pointed to by `last` (an atomic `os.replace` of the
+symlink). A kill at any moment therefore leaves the previous checkpoint whole and
+`last` pointing at a complete directory; leftover `.tmp-*` directories are ignored
+and removed by the next save.
+
+Tensors go to safetensors, everything else to JSON: the optimizer state is split
+into its tensors and its param-group settings, RNG states are stored as JSON
+(python, numpy) and base64 bytes (torch), one entry per process.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import json
+import os
+import random
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from resvla.errors import UserError
+
+CHECKPOINTS = "checkpoints"
+LAST = "last"
+TRAINING = "training"  # subdirectory with the resume-only state
+TMP_PREFIX = ".tmp-"
+POLICY_FILES = ("config.json", "model.safetensors")
+
+
+def step_name(step: int) -> str:
+    return f"{step:06d}"
+
+
+# ---- durable files --------------------------------------------------------------------
+
+
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(root: Path) -> None:
+    """fsync every file and directory under `root` (directories so that the names are durable)."""
+    for dirpath, _, filenames in os.walk(root):
+        for name in filenames:
+            _fsync_path(Path(dirpath) / name)
+        _fsync_path(Path(dirpath))
+
+
+def write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, indent=1) + "\n")
+
+
+@contextlib.contextmanager
+def atomic_directory(final: Path) -> Iterator[Path]:
+    """Yield a temporary directory beside `final`; on success make it `final` in one rename.
+
+    On an exception the temporary directory is removed and `final` is untouched."""
+    final = Path(final)
+    tmp = final.parent / f"{TMP_PREFIX}{final.name}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        fsync_tree(tmp)
+        if final.exists():  # re-saving a step: move the old one aside first, drop it after
+            old = final.parent / f"{TMP_PREFIX}old-{final.name}"
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, final)
+        _fsync_path(final.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def point(link: Path, target_name: str) -> None:
+    """Atomically make `link` a relative symlink to `target_name` (a sibling)."""
+    tmp = link.parent / f"{TMP_PREFIX}{link.name}-{os.getpid()}"
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    os.symlink(target_name, tmp)
+    os.replace(tmp, link)
+    _fsync_path(link.parent)
+
+
+def link_run_dir(run_dir: Path) -> None:
+    """RUN_DIR/config.json and model.safetensors → checkpoints/last/…, so RUN_DIR loads as a policy."""
+    for name in POLICY_FILES:
+        link = run_dir / name
+        target = f"{CHECKPOINTS}/{LAST}/{name}"
+        if link.is_symlink() and os.readlink(link) == target:
+            continue
+        if link.exists() and not link.is_symlink():
+            continue  # a real file the user put there: leave it alone
+        point(link, target)
+
+
+# ---- optimizer and RNG state as safetensors + JSON -----------------------------------------
+
+
+def optimizer_to_files(state_dict: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    """Split `optimizer.state_dict()` into tensors (for safetensors) and JSON metadata."""
+    tensors: dict[str, torch.Tensor] = {}
+    other: dict[str, dict] = {}
+    for pid, entries in state_dict["state"].items():
+        for key, value in entries.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"{pid}/{key}"] = value.detach().cpu().contiguous()
+            else:
+                other.setdefault(str(pid), {})[key] = value
+    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in state_dict["param_groups"]]
+    return tensors, {"param_groups": groups, "non_tensor_state": other}
+
+
+def optimizer_from_files(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state: dict[int, dict] = {}
+    for name, value in tensors.items():
+        pid, key = name.split("/", 1)
+        state.setdefault(int(pid), {})[key] = value
+    for pid, entries in meta.get("non_tensor_state", {}).items():
+        state.setdefault(int(pid), {}).update(entries)
+    groups = []
+    for g in meta["param_groups"]:
+        g = dict(g)
+        if isinstance(g.get("betas"), list):
+            g["betas"] = tuple(g["betas"])
+        groups.append(g)
+    return {"state": state, "param_groups": groups}
+
+
+def _b64(t: torch.Tensor) -> str:
+    return base64.b64encode(t.cpu().numpy().tobytes()).decode()
+
+
+def _unb64(s: str) -> torch.Tensor:
+    return torch.frombuffer(bytearray(base64.b64decode(s)), dtype=torch.uint8).clone()
+
+
+def rng_state() -> dict:
+    """This process's python, numpy, torch (and CUDA) RNG states, JSON-serializable."""
+    version, internal, gauss = random.getstate()
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {
+        "python": [version, list(internal), gauss],
+        "numpy": [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)],
+        "torch": _b64(torch.get_rng_state()),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = [_b64(s) for s in torch.cuda.get_rng_state_all()]
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(_unb64(state["torch"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([_unb64(s) for s in state["cuda"]])
+
+
+@contextlib.contextmanager
+def preserved_rng() -> Iterator[None]:
+    """Run a block (evaluation, a probe) without disturbing the training RNG streams."""
+    saved = rng_state()
+    try:
+        yield
+    finally:
+        set_rng_state(saved)
+
+
+# ---- finding and reading checkpoints -----------------------------------------------------
+
+
+def checkpoint_root(run_dir: str | Path) -> Path:
+    return Path(run_dir) / CHECKPOINTS
+
+
+def _is_complete(path: Path) -> bool:
+    return all((path / f).is_file() for f in POLICY_FILES) and (path / TRAINING / "state.json").is_file()
+
+
+def latest(run_dir: str | Path) -> Path | None:
+    """The newest complete checkpoint of a run: `last`, or (if that is broken) the highest step."""
+    root = checkpoint_root(run_dir)
+    last = root / LAST
+    if last.is_symlink() and _is_complete(last.resolve()):
+        return last.resolve()
+    steps = sorted((p for p in root.glob("[0-9]*") if p.is_dir() and _is_complete(p)), key=lambda p: int(p.name))
+    return steps[-1] if steps else None
+
+
+def resolve_policy_dir(path: str | Path) -> Path:
+    """A policy directory from a checkpoint dir, `checkpoints/last`, `checkpoints/`, or RUN_DIR."""
+    path = Path(path)
+    if all((path / f).is_file() for f in POLICY_FILES):
+        return (path / POLICY_FILES[1]).resolve().parent  # through RUN_DIR's symlinks to the step dir
+    run_dir = path.parent if path.name == CHECKPOINTS else path
+    found = latest(run_dir) if checkpoint_root(run_dir).is_dir() else None
+    if found is not None:
+        return found
+    raise UserError(f"{path}: no policy checkpoint here (expected {' + '.join(POLICY_FILES)}, or a run directory)")
+
+
+def prune(run_dir: str | Path, keep: int) -> None:
+    """Keep the newest `keep` step directories (0: keep all); never the one `last` points to."""
+    root = checkpoint_root(run_dir)
+    for stale in root.glob(f"{TMP_PREFIX}*"):
+        if stale.is_symlink():
+            stale.unlink()
+        elif stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
+    if keep <= 0:
+        return
+    current = latest(run_dir)
+    steps = sorted((p for p in root.glob("[0-9]*") if p.is_dir()), key=lambda p: int(p.name))
+    for old in steps[:-keep]:
+        if current is None or old.resolve() != current:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(path))
+
+
+def load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(path))
+
+
+def read_json(path: Path):
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError as e:
+        raise UserError(f"checkpoint file missing: {path}") from e
+    except json.JSONDecodeError as e:
+        raise UserError(f"checkpoint file {path} is not valid JSON: {e}") from e
