@@ -88,7 +88,7 @@ def _png_bytes(img: np.ndarray) -> bytes:
 
 def _decode_png(data: bytes) -> np.ndarray:
     with Image.open(io.BytesIO(data)) as im:
-        return np.asarray(im.convert("RGB"))
+        return np.array(im.convert("RGB"))  # a writable copy (torch warns on read-only arrays)
 
 
 def _write_json(obj, path: Path) -> None:
@@ -258,6 +258,9 @@ class DatasetWriter:
                 raise UserError(f"feature {k!r}: expected one value per frame, got shape {arr.shape}")
             if _is_camera(ft) and arr.dtype != np.uint8:
                 raise UserError(f"camera {k!r}: expected uint8 images, got {arr.dtype}")
+            if not _is_camera(ft) and np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
+                frame = int(np.argmax(~np.isfinite(arr.reshape(length, -1)).all(axis=1)))
+                raise UserError(f"feature {k!r} has NaN or Inf at frame {frame} of this episode")
         return length
 
     def add_episode(self, frames: dict[str, np.ndarray], task: str) -> None:
@@ -300,14 +303,13 @@ class DatasetWriter:
                 ep_stats[k] = st.vector_stats(values[k])
 
         data_meta = self._write_data(values, length)
-        video_meta = {}
-        for k in self.camera_keys:
-            if self.video:
+        if self.video:
+            for k in self.camera_keys:
                 part = self._tmp / "staging" / k / f"episode-{ep:06d}.mp4"
                 encode_video(values[k], part, self.fps)
                 self._video_parts[k].append((part, length / self.fps))
 
-        row = {"episode_index": ep, "tasks": [task], "length": length, **data_meta, **video_meta}
+        row = {"episode_index": ep, "tasks": [task], "length": length, **data_meta}
         for k, s in ep_stats.items():
             for name, v in s.items():
                 row[f"stats/{k}/{name}"] = np.asarray(v).tolist()
@@ -400,17 +402,26 @@ class DatasetWriter:
         return out
 
     def _write_meta(self) -> None:
-        meta_cols = {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
-        rows = [{**row, **meta_cols} for row in self._episodes]
-        table = pa.Table.from_pydict({k: [r[k] for r in rows] for k in rows[0]})
+        # LeRobot's column order: episode, data, videos, stats/*, meta/episodes.
+        first = self._episodes[0]
+        order = [k for k in first if not k.startswith(("stats/", "videos/"))]
+        order += [k for k in first if k.startswith("videos/")] + [k for k in first if k.startswith("stats/")]
+        columns = {k: [row[k] for row in self._episodes] for k in order}
+        columns["meta/episodes/chunk_index"] = [0] * len(self._episodes)
+        columns["meta/episodes/file_index"] = [0] * len(self._episodes)
+        table = pa.Table.from_pydict(columns)
         path = self._tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(table, path, compression="snappy")
 
         # The task string must be the pandas index: LeRobot maps task_index → string through it.
+        # object dtypes: pandas 3 would otherwise write large_string with numpy_type "str", which the
+        # pandas 2 that LeRobot pins reads differently; object gives what pandas 2 writes.
         tasks = sorted(self._tasks, key=self._tasks.get)
-        pd.DataFrame({"task_index": [self._tasks[t] for t in tasks]},
-                     index=pd.Index(tasks, name="task")).to_parquet(self._tmp / TASKS_PATH)
+        df = pd.DataFrame({"task_index": [self._tasks[t] for t in tasks]},
+                          index=pd.Index(tasks, name="task", dtype=object))
+        df.columns = pd.Index(df.columns, dtype=object)
+        df.to_parquet(self._tmp / TASKS_PATH)
 
         _write_json(st.to_json(self._dataset_stats()), self._tmp / STATS_PATH)
         n = len(self._episodes)
