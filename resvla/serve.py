@@ -3,7 +3,7 @@
 The protocol is openpi's (`openpi_client.WebsocketClientPolicy` works unchanged):
 on connect the server sends a metadata map; then every binary frame from the
 client is one msgpack-numpy observation map, answered by one action map
-`{"actions": (T, D) float32 raw, "state": ..., "policy_timing": {...},
+`{"actions": (T, D) float32 raw, "policy_timing": {...},
 "server_timing": {"infer_ms", "prev_total_ms"}}`. A text frame from the server
 means an error (the client raises it). `GET /healthz` answers 200 "OK".
 The client's `reset()` sends nothing, so the server keeps no per-client state:
@@ -402,10 +402,10 @@ class PolicyServer:
                     log.exception("request from %s failed", ws.remote_address)
                     await ws.send(f"server error: {type(e).__name__}: {e}")
                     continue
-                rows = request.rows
+                # Only actions and timings, as openpi's output transforms leave it: its
+                # ActionChunkBroker slices every array in the reply along the chunk axis.
                 reply = {
                     "actions": result.actions[0] if request.single else result.actions,
-                    "state": rows[0].state.numpy() if request.single else torch.stack([r.state for r in rows]).numpy(),
                     "policy_timing": result.policy_timing,
                     "server_timing": {"infer_ms": (time.monotonic() - start) * 1000},
                 }

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from openpi_client import msgpack_numpy
+from openpi_client.action_chunk_broker import ActionChunkBroker
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
@@ -72,7 +73,7 @@ def test_actions_equal_in_process_sample_for_a_seed(server, policy):
     first = client.infer({**obs, "seed": 7})
     assert first["actions"].shape == (16, 4) and first["actions"].dtype == np.float32
     np.testing.assert_array_equal(first["actions"], in_process(policy, obs, 7))
-    np.testing.assert_array_equal(first["state"], obs["observation.state"])
+    assert set(first) == {"actions", "policy_timing", "server_timing"}
     assert first["policy_timing"]["infer_ms"] > 0 and first["server_timing"]["infer_ms"] > 0
     # reset() is a no-op in openpi's client; the server keeps no per-client state, so the same
     # seeded request gives the same chunk again, and another seed another chunk.
@@ -81,6 +82,15 @@ def test_actions_equal_in_process_sample_for_a_seed(server, policy):
     np.testing.assert_array_equal(again["actions"], first["actions"])
     assert "prev_total_ms" in again["server_timing"]
     assert not np.allclose(client.infer({**obs, "seed": 8})["actions"], first["actions"])
+
+
+def test_openpi_action_chunk_broker_steps_through_a_chunk(server, policy):
+    """openpi's ActionChunkBroker slices every array of a reply along the chunk axis."""
+    obs = observation(np.random.default_rng(9))
+    broker = ActionChunkBroker(WebsocketClientPolicy(server.url), action_horizon=policy.config.n_action_steps)
+    want = in_process(policy, {**obs}, 4)
+    for step in range(policy.config.n_action_steps):
+        np.testing.assert_array_equal(broker.infer({**obs, "seed": 4})["actions"], want[step])
 
 
 def test_health_check_over_plain_http(server):
