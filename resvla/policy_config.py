@@ -36,6 +36,7 @@ class FrozenBackboneConfig:
 
     feature_cache: bool = True  # precompute frozen features once per dataset (no image augmentation then)
     image_resolution: int = 96  # input side length for EfficientNet
+    feature_map: Literal["stride16", "head"] = "stride16"  # stride16: 112-d tokens (6×6 at 96 px); head: 1280-d (3×3)
 
 
 @dataclass
