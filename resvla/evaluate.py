@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import hashlib
 import json
 import os
@@ -43,7 +44,7 @@ VIDEO_SIZE = 128  # side of the rendered frames when the policy itself sees no c
 DEFAULT_VIDEO_CAMERA = "corner2"
 # A record's settings: a rerun into the same directory must match them, or the
 # file would mix two evaluations.
-SETTING_KEYS = ("policy", "nfe", "camera", "paraphrase")
+SETTING_KEYS = ("policy", "nfe", "camera", "paraphrase", "max_steps")
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,7 @@ class Episode:
 class WorkerSpec:
     """Everything a worker needs (picklable: workers are spawned)."""
 
-    policy_dir: str | None  # None: the scripted expert
+    policy_dir: str | None  # None: the scripted expert (or a server)
     policy_id: str
     nfe: int | None
     camera: str | None  # camera the env renders (None: state only)
@@ -69,7 +70,10 @@ class WorkerSpec:
     video_dir: str | None
     videos: int  # record episodes with index < videos
     device: str
-    noise_seed: int = 0
+    max_episode_steps: int
+    server: str | None = None  # ws://HOST:PORT of a `resvla serve` policy
+    token: str | None = None
+    noise_seed: int = 0  # seeds the flow's noise; each worker gets its own
 
 
 # ---- controllers: observations of the envs that act → their actions ----------------
@@ -80,7 +84,7 @@ class _Slot:
 
     def __init__(self, episode: Episode, env, obs):
         self.episode, self.env, self.obs = episode, env, obs
-        self.steps, self.success = 0, False
+        self.steps, self.success, self.ret = 0, False, 0.0
         self.start = time.perf_counter()
         self.queue: collections.deque = collections.deque()
         self.calls, self.policy_s, self.policy_s_amortized = 0, 0.0, 0.0
@@ -137,6 +141,10 @@ class _ChunkController:
                 s.policy_s_amortized += dt / len(need)
         return [s.queue.popleft() for s in slots]
 
+    def close(self) -> None:
+        if hasattr(self.policy, "close"):  # a RemotePolicy's connection
+            self.policy.close()
+
 
 class _EnvPool:
     """Reuses environments across episodes; keeps at most `capacity` idle ones."""
@@ -154,7 +162,7 @@ class _EnvPool:
                 return env
         s = self.spec
         return self.make_env(task, camera=s.camera, image_size=s.image_size, full_state=s.full_state,
-                             paraphrase=s.paraphrase)
+                             paraphrase=s.paraphrase, max_episode_steps=s.max_episode_steps)
 
     def release(self, task: str, env) -> None:
         self.idle[id(env)] = (task, env)
@@ -169,11 +177,15 @@ class _EnvPool:
 
 
 def _make_controller(spec: WorkerSpec, policy=None):
-    if spec.policy_dir is None and policy is None:
+    if spec.policy_dir is None and spec.server is None and policy is None:
         return _ExpertController()
     import torch
 
-    if policy is None:
+    if policy is None and spec.server is not None:
+        from resvla.remote import RemotePolicy
+
+        policy = RemotePolicy(spec.server, token=spec.token)
+    elif policy is None:
         from resvla.policy import Policy
 
         policy = Policy.from_pretrained(spec.policy_dir, map_location=spec.device)
@@ -190,6 +202,19 @@ def _write_video(path: Path, frames: list, fps: int) -> None:
         for frame in frames:
             writer.append_data(frame)
     tmp.replace(path)  # a half-written video never carries the final name
+
+
+def _record(spec: WorkerSpec, s: _Slot) -> dict:
+    """One line of episodes.jsonl: the episode, its outcome, and the settings it ran under."""
+    ep = s.episode
+    return {
+        "task": ep.task, "episode": ep.index, "seed": ep.seed, "success": s.success, "steps": s.steps,
+        "return": round(s.ret, 6), "instruction": s.obs.get("task"),
+        "policy": spec.policy_id, "nfe": spec.nfe, "camera": spec.policy_camera, "paraphrase": spec.paraphrase,
+        "max_steps": spec.max_episode_steps,
+        "wall_s": round(time.perf_counter() - s.start, 4), "policy_calls": s.calls,
+        "policy_s": round(s.policy_s, 6), "policy_s_amortized": round(s.policy_s_amortized, 6),
+    }
 
 
 def run_episodes(spec: WorkerSpec, next_episode: Callable[[], Episode | None], report: Callable[[dict], None],
@@ -218,8 +243,9 @@ def run_episodes(spec: WorkerSpec, next_episode: Callable[[], Episode | None], r
             if not active or should_stop():
                 return
             for s, action in zip(active, controller.act(active)):
-                s.obs, _, terminated, truncated, info = s.env.step(action)
+                s.obs, reward, terminated, truncated, info = s.env.step(action)
                 s.steps += 1
+                s.ret += float(reward)
                 s.success = s.success or bool(info.get("success", False))
                 if s.frames is not None:
                     s.frames.append(s.obs[frame_key])
@@ -227,13 +253,7 @@ def run_episodes(spec: WorkerSpec, next_episode: Callable[[], Episode | None], r
                     ep = s.episode
                     if s.frames is not None:
                         _write_video(Path(spec.video_dir) / f"{ep.task}_ep{ep.index:03d}.mp4", s.frames, s.env.fps)
-                    report({
-                        "task": ep.task, "episode": ep.index, "seed": ep.seed, "success": s.success,
-                        "steps": s.steps, "policy": spec.policy_id, "nfe": spec.nfe, "camera": spec.policy_camera,
-                        "paraphrase": spec.paraphrase, "instruction": s.obs.get("task"),
-                        "wall_s": round(time.perf_counter() - s.start, 4), "policy_calls": s.calls,
-                        "policy_s": round(s.policy_s, 6), "policy_s_amortized": round(s.policy_s_amortized, 6),
-                    })
+                    report(_record(spec, s))
                     pool.release(ep.task, s.env)
                     slots[slots.index(s)] = None
     finally:
@@ -241,15 +261,19 @@ def run_episodes(spec: WorkerSpec, next_episode: Callable[[], Episode | None], r
             if s is not None:
                 s.env.close()
         pool.close()
+        if hasattr(controller, "close"):
+            controller.close()
 
 
-def _worker_main(spec: WorkerSpec, tasks_q, results_q, parent_pid: int) -> None:
-    """Entry point of a spawned worker: episodes from `tasks_q`, records to `results_q`."""
-    import torch
+def _worker_main(spec: WorkerSpec, episodes: list[Episode], results_q, parent_pid: int) -> None:
+    """Entry point of a spawned worker: runs `episodes`, sends records to `results_q`."""
+    if spec.policy_dir is not None or spec.server is not None:  # the expert needs no torch
+        import torch
 
-    torch.set_num_threads(1)  # two workers on two cores: one thread each
+        torch.set_num_threads(1)  # two workers on two cores: one thread each
+    it = iter(episodes)
     try:
-        run_episodes(spec, tasks_q.get, lambda rec: results_q.put(("episode", rec)),
+        run_episodes(spec, lambda: next(it, None), lambda rec: results_q.put(("episode", rec)),
                      should_stop=lambda: os.getppid() != parent_pid)  # the parent was killed: stop
         results_q.put(("done", None))
     except BaseException:  # noqa: BLE001 — hand every failure to the parent
@@ -374,6 +398,15 @@ def _policy_digest(policy) -> str:
     return h.hexdigest()[:12]
 
 
+def _resolve_checkpoint(path: Path) -> Path:
+    """A checkpoint directory from a checkpoint, `checkpoints/`, or a training run directory."""
+    from resvla.checkpoint import resolve_policy_dir
+
+    if not path.exists():
+        raise UserError(f"--policy {path}: no such directory (give a checkpoint, a run directory, or 'expert')")
+    return resolve_policy_dir(path).resolve()
+
+
 def _load_config(directory: Path):
     from resvla.config import ConfigError, from_dict
     from resvla.policy import CONFIG_FILE, WEIGHTS_FILE
@@ -412,14 +445,16 @@ def _slug(text: str) -> str:
 def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe: int | None = None,
              workers: int = 2, out_dir: str | Path | None = None, videos: int = 0, seed_offset: int = 0,
              progress: bool = True, camera: str | None = None, paraphrase: bool = False,
-             envs_per_worker: int = 4, device: str = "cpu") -> dict:
-    """Evaluate `policy` (a checkpoint directory, "expert", or a `Policy`) closed-loop.
+             envs_per_worker: int = 4, device: str = "cpu", max_episode_steps: int | None = None,
+             token: str | None = None) -> dict:
+    """Evaluate `policy` closed-loop: a checkpoint (or run) directory, "expert", a `Policy`
+    object, or the ws://HOST:PORT address of a `resvla serve` server (with `token`).
 
     `tasks`: a suite name ("mt10"), a task name, a comma list, or a list of task names.
     With `out_dir`, episodes are logged to `out_dir/episodes.jsonl` (a rerun resumes)
     and `summary.{md,json}` are written. Returns the summary dict.
     """
-    from resvla.envs import episode_seed, get_suite
+    from resvla.envs import MAX_EPISODE_STEPS, episode_seed, get_suite
 
     if episodes_per_task < 1:
         raise UserError(f"episodes per task must be ≥ 1, got {episodes_per_task}")
@@ -427,6 +462,9 @@ def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe:
         raise UserError("workers and envs per worker must be ≥ 1")
     if videos and out_dir is None:
         raise UserError("videos need an output directory")
+    max_steps = MAX_EPISODE_STEPS if max_episode_steps is None else int(max_episode_steps)
+    if max_steps < 1:
+        raise UserError(f"max episode steps must be ≥ 1, got {max_steps}")
     suite = tasks if isinstance(tasks, str) else ",".join(tasks)
     task_list = get_suite(tasks) if isinstance(tasks, str) else [t for name in tasks for t in get_suite(name)]
 
@@ -434,10 +472,19 @@ def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe:
     # that changes whenever the weights do (a resume must not mix two models).
     tmp = None
     in_memory = None
+    server = None
     if isinstance(policy, (str, Path)) and str(policy) == EXPERT:
         cfg, policy_dir, policy_id = None, None, EXPERT
+    elif isinstance(policy, str) and policy.startswith(("ws://", "wss://")):
+        from resvla.remote import RemotePolicy
+
+        with RemotePolicy(policy, token=token) as remote:  # each worker opens its own connection
+            cfg, policy_id = remote.config, str(remote.metadata.get("policy_id", policy))
+        policy_dir, server = None, policy
+        if nfe is not None and int(nfe) != cfg.nfe:
+            raise UserError(f"the server samples with nfe={cfg.nfe}; restart it with --nfe {nfe}")
     elif isinstance(policy, (str, Path)):
-        policy_dir = Path(policy).resolve()
+        policy_dir = _resolve_checkpoint(Path(policy))
         cfg = _load_config(policy_dir)
         policy_id = f"{policy_dir.name}@{_file_digest(policy_dir / 'model.safetensors')}"
     else:  # an in-memory Policy (the training loop, the quickstart)
@@ -459,9 +506,10 @@ def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe:
         policy_dir=str(policy_dir) if policy_dir else None, policy_id=policy_id, nfe=resolved_nfe,
         camera=env_camera, policy_camera=seen_camera, image_size=image_size, full_state=full_state,
         paraphrase=paraphrase, envs_per_worker=envs_per_worker, video_dir=str(out / "videos") if out and videos else None,
-        videos=videos, device=device,
+        videos=videos, device=device, max_episode_steps=max_steps, server=server, token=token,
     )
-    settings = {"policy": policy_id, "nfe": resolved_nfe, "camera": seen_camera, "paraphrase": paraphrase}
+    settings = {"policy": policy_id, "nfe": resolved_nfe, "camera": seen_camera, "paraphrase": paraphrase,
+                "max_steps": max_steps}
 
     # Episodes already done (resume), then the rest.
     wanted = [Episode(t, i, episode_seed(t, "eval", seed_offset + i)) for t in task_list
@@ -500,7 +548,7 @@ def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe:
             mine.append(r)
     summary = summarize(mine, task_list, {
         **settings, "suite": suite, "episodes_per_task": episodes_per_task, "seed_offset": seed_offset,
-        "policy_path": str(policy_dir) if isinstance(policy, (str, Path)) and policy_dir else None,
+        "policy_path": server or (str(policy_dir) if isinstance(policy, (str, Path)) and policy_dir else None),
     })
     if out is not None:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -539,13 +587,12 @@ def _run_pool(spec: WorkerSpec, pending: list[Episode], workers: int, record: Ca
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # fork after torch/mujoco/EGL state is unsafe
-    tasks_q, results_q = ctx.Queue(), ctx.Queue()
-    for ep in pending:
-        tasks_q.put(ep)
-    for _ in range(workers):
-        tasks_q.put(None)
-    procs = [ctx.Process(target=_worker_main, args=(spec, tasks_q, results_q, os.getpid()), daemon=True)
-             for _ in range(workers)]
+    results_q = ctx.Queue()
+    # A fixed share per worker (not a shared queue) and a noise seed per worker: the same
+    # command gives the same batches, so the same noise and the same episodes.
+    procs = [ctx.Process(target=_worker_main, daemon=True,
+                         args=(dataclasses.replace(spec, noise_seed=w), pending[w::workers], results_q, os.getpid()))
+             for w in range(workers)]
     for p in procs:
         p.start()
     finished = 0
@@ -576,9 +623,9 @@ def _run_pool(spec: WorkerSpec, pending: list[Episode], workers: int, record: Ca
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--policy", required=True,
-                        help="a checkpoint directory (config.json + model.safetensors), or 'expert' for the "
-                             "scripted Meta-World expert (the sanity row)")
+    parser.add_argument("--policy", default=None,
+                        help="a checkpoint directory (config.json + model.safetensors) or a training run directory "
+                             "(its latest checkpoint), or 'expert' for the scripted Meta-World expert (the sanity row)")
     parser.add_argument("--suite", default="mt10",
                         help="mt10, mt50, mw-lang, a task name (reach-v3) or a comma list (default: mt10)")
     parser.add_argument("--episodes-per-task", type=int, default=20,
@@ -602,7 +649,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="give each episode a paraphrased instruction (chosen from its seed)")
     parser.add_argument("--device", default="cpu", help="torch device for the policy (default: cpu)")
     parser.add_argument("--server", default=None, metavar="ws://HOST:PORT",
-                        help="evaluate a policy served over the openpi websocket protocol (not built yet)")
+                        help="evaluate the policy a `resvla serve` server serves, instead of --policy "
+                             "(same seeds and noise: the same episodes as evaluating its checkpoint locally)")
+    parser.add_argument("--token", default=os.environ.get("RESVLA_TOKEN"),
+                        help="the server's shared token (default: $RESVLA_TOKEN)")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="episode step limit (default: the env's, 250); an episode ends at its first success")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -610,18 +662,23 @@ def _default_out(policy: str, suite: str, nfe: int | None) -> Path:
     name = f"eval-{_slug(suite)}" + (f"-nfe{nfe}" if nfe is not None else "")
     if policy == EXPERT:
         return Path("runs") / "eval" / f"expert-{_slug(suite)}"
+    if policy.startswith(("ws://", "wss://")):
+        return Path("runs") / "eval" / f"server-{_slug(policy.split('://', 1)[1])}-{name}"
     return Path(policy) / name
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.server is not None:
-        # Hook for the remote-policy client (another module): not built yet.
-        raise UserError("--server: evaluating a served policy is not built yet")
-    out = Path(args.out) if args.out else _default_out(args.policy, args.suite, args.nfe)
+    if (args.policy is None) == (args.server is None):
+        raise UserError("give either --policy (a checkpoint or 'expert') or --server ws://HOST:PORT")
+    policy = args.policy if args.server is None else args.server
+    if args.server is not None and not args.server.startswith(("ws://", "wss://")):
+        raise UserError(f"--server {args.server!r} must look like ws://HOST:PORT")
+    out = Path(args.out) if args.out else _default_out(policy, args.suite, args.nfe)
     summary = evaluate(
-        args.policy, args.suite, args.episodes_per_task, nfe=args.nfe, workers=args.workers, out_dir=out,
+        policy, args.suite, args.episodes_per_task, nfe=args.nfe, workers=args.workers, out_dir=out,
         videos=args.videos, seed_offset=args.seed_offset, progress=not args.no_progress, camera=args.camera,
         paraphrase=args.paraphrase, envs_per_worker=args.envs_per_worker, device=args.device,
+        max_episode_steps=args.max_steps, token=args.token,
     )
     print(summary_markdown(summary))
     print(f"results: {out / 'summary.md'}  ·  {out / EPISODES_FILE}", file=sys.stderr)

@@ -63,7 +63,11 @@ def test_bad_suite_is_a_clear_error(tmp_path, capsys, name):
 def test_bad_policy_path_is_a_clear_error(tmp_path, capsys):
     code = cli.main(["eval", "--policy", str(tmp_path / "nothing"), "--suite", "reach-v3", "--no-progress"])
     err = capsys.readouterr().err
-    assert code == 2 and "not a checkpoint" in err and "Traceback" not in err
+    assert code == 2 and "no such directory" in err and "Traceback" not in err
+    (tmp_path / "empty").mkdir()
+    code = cli.main(["eval", "--policy", str(tmp_path / "empty"), "--suite", "reach-v3", "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no policy checkpoint" in err and "Traceback" not in err
 
 
 def test_truncated_last_line_is_repaired(tmp_path):
@@ -116,6 +120,7 @@ def test_killed_eval_resumes_without_duplicates_or_loss(tmp_path):
                 "Z" not in Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1][:3]]
     with open(log, "a") as f:
         f.write('{"task": "push-v3", "episo')  # a line cut off mid-write
+    argv[argv.index("--workers") + 1] = "1"  # resume in-process (any worker count resumes the same)
     assert cli.main(argv) == 0
     after = _lines(out)
     assert [json.dumps(r) for r in after[: len(before)]] == [json.dumps(json.loads(x)) for x in before]
@@ -142,7 +147,8 @@ def test_tiny_policy_checkpoint_end_to_end_with_workers_and_videos(tmp_path):
     _tiny_policy().save_pretrained(ckpt)
     out = tmp_path / "ev"
     argv = ["eval", "--policy", str(ckpt), "--suite", "reach-v3", "--episodes-per-task", "2", "--nfe", "1",
-            "--workers", "2", "--envs-per-worker", "1", "--videos", "1", "--out", str(out), "--no-progress"]
+            "--workers", "2", "--envs-per-worker", "1", "--videos", "1", "--max-steps", "30", "--out", str(out),
+            "--no-progress"]
     assert cli.main(argv) == 0
     s = json.loads((out / "summary.json").read_text())
     for key in ("policy", "nfe", "success_rate", "overall", "per_task", "policy_ms_per_call",
@@ -153,8 +159,8 @@ def test_tiny_policy_checkpoint_end_to_end_with_workers_and_videos(tmp_path):
     recs = _lines(out)
     # Paired with every other policy: the expert's seeds.
     assert sorted(r["seed"] for r in recs) == [episode_seed("reach-v3", "eval", i) for i in range(2)]
-    # One chunk per n_action_steps (4) executed steps.
-    assert all(r["policy_calls"] == -(-r["steps"] // 4) for r in recs)
+    # An untrained policy runs to the step limit, re-planning every n_action_steps (4) steps.
+    assert all(r["steps"] == 30 and r["policy_calls"] == 8 and not r["success"] for r in recs)
     video = out / "videos" / "reach-v3_ep000.mp4"
     frames = imageio.mimread(video)
     ep0 = next(r for r in recs if r["episode"] == 0)
@@ -167,15 +173,39 @@ def test_tiny_policy_checkpoint_end_to_end_with_workers_and_videos(tmp_path):
 
 def test_in_memory_policy_api_keeps_training_mode():
     policy = _tiny_policy().train()
-    s = evaluate(policy, "reach-v3", 2, workers=1, progress=False, envs_per_worker=2)
+    s = evaluate(policy, "reach-v3", 2, workers=1, progress=False, envs_per_worker=2, max_episode_steps=20)
     assert policy.training
     assert s["per_task"]["reach-v3"]["n"] == 2 and s["policy"].startswith("in-memory@")
-    assert s["overall"]["n"] == 2 and 0.0 <= s["success_rate"] <= 1.0
+    assert s["overall"]["n"] == 2 and s["overall"]["mean_steps"] == 20 and s["max_steps"] == 20
 
 
-def test_server_flag_is_not_built_yet(capsys):
-    code = cli.main(["eval", "--policy", "expert", "--server", "ws://localhost:8000", "--no-progress"])
-    assert code == 2 and "not built yet" in capsys.readouterr().err
+def _outcomes(out: Path) -> list[tuple]:
+    return sorted((r["task"], r["seed"], r["success"], r["steps"], r["return"], r["policy"], r["nfe"])
+                  for r in _lines(out))
+
+
+def test_served_policy_gives_the_same_episodes_as_its_checkpoint(tmp_path):
+    from resvla.evaluate import _file_digest
+    from resvla.policy import Policy
+    from resvla.serve import PolicyServer, ServerThread
+
+    ckpt = tmp_path / "ckpt"
+    _tiny_policy().save_pretrained(ckpt)
+    common = ["--suite", "reach-v3", "--episodes-per-task", "2", "--workers", "1", "--envs-per-worker", "2",
+              "--max-steps", "24", "--no-progress"]
+    assert cli.main(["eval", "--policy", str(ckpt), "--out", str(tmp_path / "local"), *common]) == 0
+    policy_id = f"ckpt@{_file_digest(ckpt / 'model.safetensors')}"
+    server = PolicyServer(Policy.from_pretrained(ckpt), token="s3cret", policy_id=policy_id)
+    with ServerThread(server) as s:
+        argv = ["eval", "--server", s.url, "--token", "s3cret", "--out", str(tmp_path / "remote"), *common]
+        assert cli.main(argv) == 0
+    assert _outcomes(tmp_path / "remote") == _outcomes(tmp_path / "local")
+
+
+def test_policy_xor_server(capsys):
+    assert cli.main(["eval", "--policy", "expert", "--server", "ws://localhost:8000", "--no-progress"]) == 2
+    assert cli.main(["eval", "--no-progress"]) == 2
+    assert capsys.readouterr().err.count("either --policy") == 2
 
 
 @pytest.mark.slow
