@@ -10,6 +10,7 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,15 +32,19 @@ CAM = "observation.images.corner2"
 TIMEOUT = 20  # seconds any single client call may take before the test fails
 
 
-def tiny_policy(variant: str = "resvla", seed: int = 0, image: bool = True) -> Policy:
+def tiny_policy(variant: str = "resvla", seed: int = 0, cameras: tuple[str, ...] = (CAM,), state_dim: int = 4,
+                action_dim: int = 4) -> Policy:
     torch.manual_seed(seed)
     cfg = make_config(
-        variant, image_keys=(CAM,) if image else (), image_size=(32, 32), hidden=32, heads=2, expert_depth=1,
-        anchor_depth=1, anchor_queries=4, backbone={"width": 32, "tiny": {"conv_channels": [8, 16]}},
+        variant, image_keys=cameras, image_size=(32, 32), hidden=32, heads=2, expert_depth=1, anchor_depth=1,
+        anchor_queries=4, state_dim=state_dim, action_dim=action_dim,
+        backbone={"width": 32, "tiny": {"conv_channels": [8, 16]}},
     )
     # Non-trivial statistics, so un-normalisation on the server is exercised.
-    stats = {"observation.state": {"mean": [0.1, -0.2, 0.3, 0.0], "std": [0.5, 0.5, 2.0, 1.0]},
-             "action": {"mean": [0.0, 0.1, -0.1, 0.5], "std": [0.3, 0.3, 0.3, 0.8]}}
+    stats = {"observation.state": {"mean": np.linspace(-0.2, 0.3, state_dim).tolist(),
+                                   "std": np.linspace(0.5, 2.0, state_dim).tolist()},
+             "action": {"mean": np.linspace(-0.1, 0.5, action_dim).tolist(),
+                        "std": np.linspace(0.3, 0.8, action_dim).tolist()}}
     return Policy(cfg, stats).eval()
 
 
@@ -282,3 +287,28 @@ def test_raw_websocket_client_gets_metadata_first(server):
     with connect(server.url, open_timeout=TIMEOUT) as ws:
         meta = msgpack_numpy.unpackb(ws.recv(timeout=TIMEOUT))
         assert meta["server"] == "resvla" and meta["keymap"]["name"] == "metaworld"
+
+
+def _run_example(name: str, *args: str) -> str:
+    script = Path(__file__).resolve().parent.parent / "examples" / name
+    done = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout
+
+
+def test_libero_example_client_drives_a_libero_keymap_server():
+    policy = tiny_policy(cameras=("observation.images.agentview", "observation.images.wrist"), state_dim=8,
+                         action_dim=7)
+    with ServerThread(PolicyServer(policy, load_keymap("libero"), token="k")) as s:
+        out = _run_example("libero_client.py", "--port", str(s.port), "--token", "k", "--steps", "10")
+        assert s.server.batcher.batch_sizes == [1, 1]  # 10 steps, 8 per chunk: two chunks
+    assert "2 chunks of shape (16, 7)" in out
+
+
+def test_metaworld_example_client_runs_an_episode(policy):
+    with ServerThread(PolicyServer(policy)) as s:
+        out = _run_example("metaworld_client.py", "--port", str(s.port), "--task", "reach-v3", "--episodes", "1",
+                           "--max-steps", "12")
+        assert len(s.server.batcher.batch_sizes) == 2  # 12 steps, 8 per chunk
+    assert "episode 0: failure after 12 steps" in out or "episode 0: success" in out
+    assert "reach-v3: " in out
