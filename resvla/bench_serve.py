@@ -3,10 +3,11 @@
     python -m resvla.bench_serve                       # a fresh default-size policy, 1/4/16 clients
     python -m resvla.bench_serve --policy CKPT --clients 1,4,16 --requests 40 --json out.json
 
-For each batching mode the server runs as its own `resvla serve` process on
+For each batching mode a server runs as its own `resvla serve` process on
 127.0.0.1 (so clients and server do not share a GIL); each client is a real
 `openpi_client.WebsocketClientPolicy` in a thread of this process, sending
 observations back to back. Latency is the client's round trip per request.
+The modes take turns in short rounds, so a shared machine's load hits them alike.
 Every run is bounded in requests and in time (`--max-seconds`).
 """
 
@@ -81,6 +82,8 @@ def _observation(rng: np.random.Generator, meta: dict) -> dict:
 
 
 def measure(port: int, clients: int, requests: int, warmup: int, max_seconds: float) -> dict:
+    """`clients` concurrent clients, `requests` timed round trips each: raw latencies (ms),
+    the batch size each reply reports, the wall time, and any errors."""
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
     conns = [WebsocketClientPolicy(f"ws://127.0.0.1:{port}") for _ in range(clients)]
@@ -117,16 +120,24 @@ def measure(port: int, clients: int, requests: int, warmup: int, max_seconds: fl
     wall = time.monotonic() - start
     for c in conns:
         c._ws.close()
-    lat = np.array([x for per in latencies for x in per])
+    return {"latencies": [x for per in latencies for x in per], "batch_sizes": batch_sizes, "wall": wall,
+            "errors": errors}
+
+
+def summarize(mode: str, clients: int, runs: list[dict]) -> dict:
+    lat = np.array([x for r in runs for x in r["latencies"]])
+    batches = [b for r in runs for b in r["batch_sizes"]]
+    wall = sum(r["wall"] for r in runs)
     return {
+        "mode": mode,
         "clients": clients,
         "requests": int(lat.size),
-        "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
-        "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
-        "mean_ms": float(lat.mean()) if lat.size else None,
-        "throughput_rps": float(lat.size / wall) if wall > 0 else None,
-        "mean_batch": float(np.mean(batch_sizes)) if batch_sizes else None,
-        "errors": errors,
+        "p50_ms": float(np.percentile(lat, 50)) if lat.size else float("nan"),
+        "p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        "mean_ms": float(lat.mean()) if lat.size else float("nan"),
+        "throughput_rps": float(lat.size / wall) if wall > 0 else float("nan"),
+        "mean_batch": float(np.mean(batches)) if batches else float("nan"),
+        "errors": [e for r in runs for e in r["errors"]],
     }
 
 
@@ -136,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=int, default=96, help="image side of the default policy (default 96)")
     p.add_argument("--clients", default="1,4,16", help="comma list of concurrent client counts (default 1,4,16)")
     p.add_argument("--requests", type=int, default=40, help="timed requests per client (default 40)")
+    p.add_argument("--rounds", type=int, default=4,
+                   help="split the requests into this many rounds, alternating the modes, so a machine's "
+                        "changing load spreads evenly over them (default 4)")
     p.add_argument("--warmup", type=int, default=3, help="untimed requests per client first (default 3)")
     p.add_argument("--modes", default=",".join(MODES), help=f"batching modes: {', '.join(MODES)}")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the server (default 1)")
@@ -156,16 +170,25 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     with tempfile.TemporaryDirectory(prefix="resvla-bench-serve-") as tmp:
         policy_dir = Path(args.policy) if args.policy else _default_policy(Path(tmp) / "policy", args.image_size)
-        for mode in modes:
-            proc, port = _start_server(policy_dir, mode, args.threads, args.device)
-            try:
-                for n in counts:
-                    r = {"mode": mode, **measure(port, n, args.requests, args.warmup, args.max_seconds)}
+        servers = {}
+        try:
+            for mode in modes:  # all up at once: idle servers cost nothing, and rounds can alternate
+                servers[mode] = _start_server(policy_dir, mode, args.threads, args.device)
+            per_round = max(1, args.requests // max(1, args.rounds))
+            for n in counts:
+                runs: dict[str, list[dict]] = {m: [] for m in modes}
+                for _ in range(max(1, args.rounds)):
+                    for mode in modes:
+                        runs[mode].append(measure(servers[mode][1], n, per_round, args.warmup, args.max_seconds))
+                for mode in modes:
+                    r = summarize(mode, n, runs[mode])
                     console.print(f"{mode:>10}  {n:>3} clients: p50 {r['p50_ms']:.1f} ms  p99 {r['p99_ms']:.1f} ms"
                                   f"  {r['throughput_rps']:.1f} req/s  batch {r['mean_batch']:.2f}")
                     results.append(r)
-            finally:
+        finally:
+            for proc, _ in servers.values():
                 proc.terminate()
+            for proc, _ in servers.values():
                 proc.wait(10)
 
     table = Table(title=f"resvla serve latency ({os.cpu_count()} CPUs, server on {args.device}, "

@@ -8,7 +8,7 @@ from resvla import bench_serve
 @pytest.mark.slow
 def test_benchmark_runs_end_to_end_and_writes_json(tmp_path):
     out = tmp_path / "bench.json"
-    rc = bench_serve.main(["--clients", "1,3", "--requests", "4", "--warmup", "1", "--modes", "off,batch-2ms",
+    rc = bench_serve.main(["--clients", "1,3", "--requests", "4", "--rounds", "2", "--warmup", "1", "--modes", "off,batch-2ms",
                            "--image-size", "32", "--max-seconds", "60", "--json", str(out)])
     report = json.loads(out.read_text())
     assert rc == 0

@@ -60,6 +60,7 @@ SAFE_DTYPE_KINDS = "biuf"
 RNG_STATE = "rng_state"
 BATCH = "__batch__"  # our extension: several observations in one message, sampled in one call
 MAX_ROWS = 256
+MAX_QUEUE = 2
 
 
 # ---- decoding ------------------------------------------------------------------------
@@ -109,6 +110,8 @@ def image_tensor(img, size: tuple[int, int], name: str) -> torch.Tensor:
         img = img.transpose(2, 0, 1)
     elif img.shape[0] != 3:
         raise BadRequest(f"image {name!r} must have 3 channels first or last, got shape {img.shape}")
+    if min(img.shape[1:]) < 1:
+        raise BadRequest(f"image {name!r} is empty: shape {img.shape}")
     # np.array copies: decoded arrays are read-only views of the message.
     if img.dtype == np.uint8:
         t = torch.from_numpy(np.array(img, order="C")).float().div_(255.0)
@@ -116,6 +119,8 @@ def image_tensor(img, size: tuple[int, int], name: str) -> torch.Tensor:
         t = torch.from_numpy(np.array(img, dtype=np.float32, order="C"))
         if not torch.isfinite(t).all():
             raise BadRequest(f"image {name!r} has non-finite values")
+        if t.numel() and (t.min() < -0.01 or t.max() > 1.01):  # a 0–255 float image is a client bug
+            raise BadRequest(f"float image {name!r} must lie in [0, 1] (send uint8 for 0–255 values)")
     else:
         raise BadRequest(f"image {name!r} must be uint8 or float, got {img.dtype}")
     if tuple(t.shape[-2:]) != tuple(size):
@@ -156,7 +161,7 @@ def prepare_row(obs: dict, keymap: KeyMap, cfg) -> tuple[Row, object]:
     if cfg.state_dim:
         parts = []
         for key, part in zip(keymap.state, mapped[STATE]):
-            arr = np.asarray(part) if isinstance(part, (np.ndarray, list, tuple, int, float)) else None
+            arr = np.asarray(part) if isinstance(part, (np.ndarray, np.generic, list, tuple, int, float)) else None
             if arr is None or arr.dtype.kind not in "biuf":
                 raise BadRequest(f"state {key!r} must be a numeric array, got {_describe(part)}")
             parts.append(arr.astype(np.float32).reshape(-1))
@@ -422,8 +427,10 @@ class PolicyServer:
 
     async def start(self, host: str = "127.0.0.1", port: int = 8000) -> Server:
         self.batcher = Batcher(self.policy, self.nfe, self.max_batch, self.window_ms)
+        # max_queue: frames buffered per connection beyond the one being served. Memory is
+        # bounded by about max_clients × (MAX_QUEUE + 1) × max_size.
         return await serve(
-            self._handler, host, port, compression=None, max_size=self.max_size,
+            self._handler, host, port, compression=None, max_size=self.max_size, max_queue=MAX_QUEUE,
             process_request=self._process_request,
         )
 

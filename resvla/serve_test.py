@@ -105,13 +105,13 @@ def test_health_check_over_plain_http(server):
 
 @pytest.mark.parametrize("style", ["libero", "aloha"])
 def test_other_clients_key_maps_and_image_layouts(policy, style):
-    """A LIBERO-style client (flat slash keys, larger HWC images) and an ALOHA-style one
-    (nested images, CHW) get what the in-process policy gives for the same content."""
+    """A LIBERO-style client (flat slash keys, larger float HWC images) and an ALOHA-style one
+    (nested images, uint8 CHW) get what the in-process policy gives for the same content."""
     rng = np.random.default_rng(1)
     obs = observation(rng, size=64)  # the server resizes 64 → 32 as the policy would
     img, state = obs[CAM], obs["observation.state"]
     if style == "libero":
-        sent = {"observation/image": img, "observation/wrist_image": img[::-1].copy(),
+        sent = {"observation/image": img.astype(np.float32) / 255, "observation/wrist_image": img[::-1].copy(),
                 "observation/state": state, "prompt": obs["task"], "seed": 3}
     else:
         sent = {"images": {"cam_high": img.transpose(2, 0, 1).copy()}, "state": state, "prompt": obs["task"],
@@ -153,6 +153,8 @@ def test_malformed_requests_are_answered_and_the_connection_survives(server, pol
         "4 channels": {**good, CAM: np.zeros((32, 32, 4), np.uint8)},
         "int16 image": {**good, CAM: good[CAM].astype(np.int16)},
         "nan image": {**good, CAM: np.full((3, 32, 32), np.nan, np.float32)},
+        "0-255 float image": {**good, CAM: good[CAM].astype(np.float32)},
+        "empty image": {**good, CAM: np.zeros((0, 0, 3), np.uint8)},
         "state size": {**good, "observation.state": np.zeros(5, np.float32)},
         "string state": {**good, "observation.state": "up"},
         "bad seed": {**good, "seed": -1},
