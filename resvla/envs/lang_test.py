@@ -1,0 +1,65 @@
+"""mw-lang: the instruction, not the scene, decides the goal."""
+
+import numpy as np
+import pytest
+
+from resvla.envs import make_env
+from resvla.envs.lang import COLOURS, lang_tasks
+from resvla.envs.metaworld_test import delivered, run_expert
+from resvla.errors import UserError
+
+
+def marker(env, colour):
+    mw = env.unwrapped_metaworld
+    return mw.data.site_xpos[mw.model.site(f"resvla_goal_{colour}").id].copy()
+
+
+def test_same_seed_same_scene_whatever_colour_is_named():
+    envs = {c: make_env(f"mw-lang/reach-{c}", image_size=48) for c in ("blue", "yellow")}
+    first = {c: e.reset(seed=21)[0] for c, e in envs.items()}
+    np.testing.assert_array_equal(
+        first["blue"]["observation.images.corner2"], first["yellow"]["observation.images.corner2"]
+    )
+    assert first["blue"]["task"] == "reach the blue target"
+    assert first["yellow"]["task"] == "reach the yellow target"
+    # Another seed moves the candidates (the colours' places are drawn per episode).
+    before = marker(envs["blue"], "blue")
+    envs["blue"].reset(seed=22)
+    assert np.linalg.norm(marker(envs["blue"], "blue") - before) > 1e-3
+
+
+@pytest.mark.parametrize("base", ["reach", "push"])
+def test_expert_reaches_the_named_goal_and_colours_lead_apart(base):
+    ends = {}
+    for colour in ("green", "purple"):
+        env = make_env(f"mw-lang/{base}-{colour}", camera=None, full_state=True)
+        _, success, obs = run_expert(env, seed=5)
+        assert success
+        mw = env.unwrapped_metaworld
+        end = mw.tcp_center.copy() if base == "reach" else obs["observation.state"][4:7]
+        dist = {c: np.linalg.norm((end - marker(env, c))[: 2 if base == "push" else 3]) for c in COLOURS}
+        assert min(dist, key=dist.get) == colour and dist[colour] < 0.05
+        assert not obs["observation.state"][-3:].any()  # the goal slot would give the answer away
+        ends[colour] = end
+    assert np.linalg.norm(ends["green"] - ends["purple"]) > 0.08
+
+
+def test_markers_are_visible_where_they_are():
+    env = make_env("mw-lang/pick-place-blue", image_size=96)
+    obs, _ = env.reset(seed=2)
+    img = obs["observation.images.corner2"].astype(int)
+    seen = 0
+    for colour, rgba in COLOURS.items():
+        match = np.abs(img - np.array(rgba[:3]) * 255).sum(-1) < 120
+        r, c = delivered(env, "corner2", marker(env, colour), 96)
+        seen += match[max(0, int(r) - 3) : int(r) + 4, max(0, int(c) - 3) : int(c) + 4].any()
+    assert seen >= 3  # one may hide behind the arm
+    mw = env.unwrapped_metaworld
+    assert mw.model.site_rgba[mw.model.site("goal").id, 3] == 0  # Meta-World's own goal is hidden
+
+
+def test_names():
+    assert len(lang_tasks()) == 12 and "mw-lang/push-yellow" in lang_tasks()
+    for bad in ("mw-lang/reach-red", "mw-lang/fly-blue", "mw-lang/reach"):
+        with pytest.raises(UserError):
+            make_env(bad)
