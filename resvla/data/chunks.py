@@ -12,7 +12,6 @@ import os
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from resvla.batch import ACTION, ACTION_PAD, STATE, TASK
 from resvla.data.format import StoredDataset, read_dataset
@@ -41,9 +40,11 @@ class ShiftAugment:
         single = img.ndim == 3
         x = img[None] if single else img
         b, _, h, w = x.shape
-        padded = F.pad(x, (self.pad,) * 4, mode="replicate")
-        offsets = torch.randint(0, 2 * self.pad + 1, (b, 2), generator=self.generator)
-        out = torch.stack([padded[i, :, dy:dy + h, dx:dx + w] for i, (dy, dx) in enumerate(offsets.tolist())])
+        offsets = torch.randint(-self.pad, self.pad + 1, (b, 2), generator=self.generator)
+        # Replicate padding then cropping = indexing with clamped, shifted row/column indices.
+        rows = (torch.arange(h)[None] + offsets[:, :1]).clamp_(0, h - 1)
+        cols = (torch.arange(w)[None] + offsets[:, 1:]).clamp_(0, w - 1)
+        out = torch.stack([x[i][:, rows[i]][:, :, cols[i]] for i in range(b)])
         return out[0] if single else out
 
     def __repr__(self) -> str:
@@ -96,11 +97,18 @@ class ChunkDataset(torch.utils.data.Dataset):
         # episode work too; ours have one task per episode.
         self.task_index = self.data.column("task_index").astype(np.int64)
 
+        # Images: decoded once into memory when that fits (default), else the encoded PNGs are held
+        # in memory and decoded per item, else (huge datasets) read per episode from the files.
         self._images: dict[str, np.ndarray] = {}
         if cache_images is None:
             cache_images = self.decoded_image_mb() <= CACHE_LIMIT_MB
         if cache_images:
-            self._images = {k: self.data.images(k) for k in self.image_keys}
+            progress = self.data.num_frames >= 5000
+            self._images = {k: self.data.images(k, progress=progress) for k in self.image_keys}
+        else:
+            for k in self.image_keys:
+                if features[k]["dtype"] == "image" and self.data.png_mb(k) <= CACHE_LIMIT_MB:
+                    self.data.load_png_bytes(k)
         self._pid = os.getpid()
 
     # -- LeRobot-like metadata
@@ -148,7 +156,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         if key in self._images:
             return self._images[key][index]
         if os.getpid() != self._pid:  # a DataLoader worker: open our own file handles
-            self.data, self._pid = read_dataset(self.root), os.getpid()
+            self.data, self._pid = self.data.reopen(), os.getpid()
         return self.data.image(key, index)
 
     def __getitem__(self, index: int) -> dict:
@@ -172,3 +180,82 @@ class ChunkDataset(torch.utils.data.Dataset):
 
 
 __all__ = ["ChunkDataset", "ShiftAugment"]
+
+
+def _time_loader(ds: ChunkDataset, batch_size: int, workers: int, batches: int) -> float:
+    """Seconds per batch of a shuffled DataLoader, after one warm-up batch (worker start-up excluded)."""
+    import time
+
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=workers,
+                                         drop_last=True, generator=torch.Generator().manual_seed(0),
+                                         worker_init_fn=lambda _: torch.set_num_threads(1))
+    it = iter(loader)
+    next(it)
+    t0 = time.perf_counter()
+    for _ in range(batches):
+        next(it)
+    return (time.perf_counter() - t0) / batches
+
+
+def _time_train_step(ds: ChunkDataset, batch_size: int, steps: int) -> float:
+    """Seconds per optimizer step of the default pixel ResVLA policy (tiny backbone) on one batch."""
+    import time
+
+    from resvla.policy import Policy
+    from resvla.policy_config import make_config
+
+    h, w, _ = ds.features[ds.image_keys[0]]["shape"]
+    cfg = make_config("resvla", chunk_size=ds.chunk_size, action_dim=ds.actions.shape[1],
+                      state_dim=0 if ds.states is None else ds.states.shape[1],
+                      image_keys=tuple(ds.image_keys), image_size=(h, w))
+    policy = Policy(cfg, ds.stats).train()
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    batch = torch.utils.data.default_collate([ds[i] for i in range(batch_size)])
+    for i in range(steps + 1):
+        if i == 1:
+            t0 = time.perf_counter()
+        loss, _ = policy.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return (time.perf_counter() - t0) / steps
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Measure the loader (python -m resvla.data.chunks DATASET): time per batch, cached vs lazy
+    images and 0 vs 2 workers, with the ±4 px shift, and optionally a training step to compare."""
+    import argparse
+    import time
+
+    p = argparse.ArgumentParser(prog="python -m resvla.data.chunks", description=main.__doc__)
+    p.add_argument("dataset", help="a LeRobotDataset v3.0 root with at least one camera")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--chunk-size", type=int, default=16)
+    p.add_argument("--batches", type=int, default=30, help="timed batches per setting")
+    p.add_argument("--workers", type=int, nargs="+", default=[0, 2])
+    p.add_argument("--train-steps", type=int, default=10, help="timed policy steps (0: skip)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    aug = ShiftAugment(pad=4)
+    rows = []
+    for cache in (True, False):
+        t0 = time.perf_counter()
+        ds = ChunkDataset(args.dataset, args.chunk_size, augment=aug, cache_images=cache)
+        opened = time.perf_counter() - t0
+        for workers in args.workers:
+            sec = _time_loader(ds, args.batch_size, workers, args.batches)
+            rows.append((cache, workers, opened, sec))
+            print(f"images {'cached' if cache else 'lazy  '}  workers={workers}  open {opened:6.2f} s  "
+                  f"{sec * 1000:7.1f} ms/batch of {args.batch_size}", flush=True)
+    if args.train_steps:
+        step = _time_train_step(ds, args.batch_size, args.train_steps)
+        print(f"train step (resvla default, tiny backbone, 1 thread): {step * 1000:.1f} ms/step")
+        for cache, workers, _, sec in rows:
+            # With workers the loader overlaps the step, so only the part exceeding it would stall.
+            share = sec / (sec + step) if workers == 0 else max(0.0, sec / 2 - step) / max(sec / 2, step)
+            print(f"  loader share, {'cached' if cache else 'lazy'} images, workers={workers}: {share:.0%}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

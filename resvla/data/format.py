@@ -25,6 +25,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
+from tqdm import tqdm
 
 from resvla.data import stats as st
 from resvla.errors import UserError
@@ -518,8 +519,8 @@ class StoredDataset:
     """Read access to a LeRobotDataset v3.0: metadata eagerly, frame data on demand.
 
     `column(key)` gives a numeric feature for all frames as numpy (cached); `image(key, i)`
-    decodes one frame lazily (PNG row groups and video episodes are cached); `images(key)` decodes
-    a whole camera at once (fast path for caching a small dataset in memory).
+    decodes one frame lazily (from PNG bytes held by `load_png_bytes`, else from a few cached row
+    groups; video episodes are cached); `images(key)` decodes a whole camera at once.
     """
 
     def __init__(self, root: Path, info: dict, tasks: list[str], episodes: list[Episode],
@@ -537,7 +538,15 @@ class StoredDataset:
         self.num_frames = int(self._file_starts[-1])
         self._columns: dict[str, np.ndarray] = {}
         self._cache: OrderedDict = OrderedDict()
+        self._png: dict[str, list[tuple[pa.Array, pa.Array]]] = {}
         self._frame_episode = np.repeat(np.arange(len(episodes)), [e.length for e in episodes])
+
+    def reopen(self) -> StoredDataset:
+        """The same dataset with fresh file handles (for a forked DataLoader worker); PNG bytes
+        already held in memory are shared, not read again."""
+        fresh = read_dataset(self.root)
+        fresh._png, fresh._columns = self._png, self._columns
+        return fresh
 
     @property
     def num_episodes(self) -> int:
@@ -579,17 +588,39 @@ class StoredDataset:
             self._cache.popitem(last=False)
         return value
 
+    def png_mb(self, key: str) -> float:
+        """Stored size of a PNG camera column (≈ the memory its encoded frames take)."""
+        return sum(f.metadata.row_group(rg).column(f.schema_arrow.get_field_index(key)).total_compressed_size
+                   for f in self._pq_files for rg in range(f.num_row_groups)) / 1024**2
+
+    def load_png_bytes(self, key: str) -> None:
+        """Keep a PNG camera's encoded frames in memory, so `image()` only decodes (no file reads)."""
+        if key not in self._png:
+            self._png[key] = [self._cells(f.read(columns=[key]).column(0)) for f in self._pq_files]
+
+    @staticmethod
+    def _cells(col) -> tuple[pa.Array, pa.Array]:
+        col = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+        return col.field("bytes"), col.field("path")
+
     def _png_cell(self, key: str, index: int) -> bytes:
         fi = int(np.searchsorted(self._file_starts, index, side="right") - 1)
         row = index - int(self._file_starts[fi])
-        rg = int(np.searchsorted(self._rg_starts[fi], row, side="right") - 1)
-        table = self._cached((key, fi, rg), lambda: self._pq_files[fi].read_row_group(rg, columns=[key]))
-        cell = table.column(0)[row - int(self._rg_starts[fi][rg])].as_py()
-        if cell is None or (cell.get("bytes") is None and not cell.get("path")):
-            raise UserError(f"frame {index} of {key!r} has no image in {self.data_files[fi]}")
-        if cell.get("bytes") is None:  # a path-only cell refers to a file in the dataset folder
-            return (self.root / cell["path"]).read_bytes()
-        return cell["bytes"]
+        if key in self._png:
+            data, paths = self._png[key][fi]
+        else:  # one row group (one episode) at a time, a few kept
+            rg = int(np.searchsorted(self._rg_starts[fi], row, side="right") - 1)
+            data, paths = self._cached((key, fi, rg), lambda: self._cells(
+                self._pq_files[fi].read_row_group(rg, columns=[key]).column(0)))
+            row -= int(self._rg_starts[fi][rg])
+        return self._cell_bytes(data[row].as_py(), paths[row].as_py(), key, index)
+
+    def _cell_bytes(self, data: bytes | None, path: str | None, key: str, index: int) -> bytes:
+        if data is not None:
+            return data
+        if path:  # a path-only cell refers to a file in the dataset folder
+            return (self.root / path).read_bytes()
+        raise UserError(f"frame {index} of {key!r} in {self.root} has no image")
 
     def _video_episode(self, key: str, ep: Episode) -> np.ndarray:
         h, w, _ = self.features[key]["shape"]
@@ -608,21 +639,24 @@ class StoredDataset:
         frames = self._video_episode(key, ep)
         return frames[min(index - ep.from_index, len(frames) - 1)]
 
-    def images(self, key: str) -> np.ndarray:
-        """All frames of a camera as one (N, H, W, 3) uint8 array."""
+    def images(self, key: str, progress: bool = False) -> np.ndarray:
+        """All frames of a camera as one (N, H, W, 3) uint8 array (a progress bar if asked)."""
         ft = self.features.get(key)
         if ft is None or not _is_camera(ft):
             raise UserError(f"{key!r} is not a camera of {self.root}; cameras: {self.camera_keys}")
         h, w, c = ft["shape"]
         out = np.empty((self.num_frames, h, w, c), np.uint8)
         if ft["dtype"] == "image":
+            bar = tqdm(total=self.num_frames, desc=f"decoding {key}", unit="frame", disable=not progress,
+                       leave=False)
             i = 0
             for f in self._pq_files:
-                for rg in range(f.num_row_groups):
-                    for cell in f.read_row_group(rg, columns=[key]).column(0).to_pylist():
-                        out[i] = _decode_png(cell["bytes"]) if cell["bytes"] is not None else \
-                            _decode_png((self.root / cell["path"]).read_bytes())
-                        i += 1
+                data, paths = self._cells(f.read(columns=[key]).column(0))
+                for cell, path in zip(data.to_pylist(), paths.to_pylist()):
+                    out[i] = _decode_png(self._cell_bytes(cell, path, key, i))
+                    i += 1
+                    bar.update()
+            bar.close()
             return out
         decoded: dict[Path, np.ndarray] = {}  # decode each mp4 once, then slice episodes out of it
         for ep in self.episodes:
