@@ -35,6 +35,7 @@ import hmac
 import http
 import ipaddress
 import logging
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -497,8 +498,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 exposes it)")
     parser.add_argument("--port", type=int, default=8000, help="TCP port (default 8000, openpi's)")
-    parser.add_argument("--token", default=None,
-                        help="shared secret; clients pass it as openpi_client api_key (Authorization: Api-Key ...)")
+    parser.add_argument("--token", default=os.environ.get("RESVLA_TOKEN"),
+                        help="shared secret; clients pass it as openpi_client api_key (Authorization: Api-Key ...); "
+                        "default $RESVLA_TOKEN, which keeps it out of the process list")
     parser.add_argument("--max-message-mb", type=float, default=16,
                         help="largest observation accepted, in MiB (default 16); larger ones close the connection")
     parser.add_argument("--keymap", default="metaworld",

@@ -253,7 +253,7 @@ def _free_port() -> int:
 def test_cli_serves_a_checkpoint(tmp_path, policy):
     policy.save_pretrained(tmp_path / "ckpt")
     port = _free_port()
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RESVLA_TOKEN": "from-env"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "resvla.cli", "serve", "--policy", str(tmp_path / "ckpt"), "--port", str(port),
          "--threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, text=True,
@@ -270,7 +270,9 @@ def test_cli_serves_a_checkpoint(tmp_path, policy):
                 pass
             assert time.monotonic() < deadline, "server did not come up"
             time.sleep(0.2)
-        client = WebsocketClientPolicy(f"ws://127.0.0.1:{port}")
+        with pytest.raises(InvalidStatus):
+            WebsocketClientPolicy(f"ws://127.0.0.1:{port}")
+        client = WebsocketClientPolicy(f"ws://127.0.0.1:{port}", api_key="from-env")
         assert client.get_server_metadata()["policy_id"].startswith("ckpt@")
         obs = observation(np.random.default_rng(8))
         np.testing.assert_array_equal(client.infer({**obs, "seed": 2})["actions"], in_process(policy, obs, 2))
