@@ -35,7 +35,7 @@ from resvla.errors import UserError
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
 # These cameras' frames come out upside-down (measured: docs/metaworld.md); rotate them 180°.
 UPSIDE_DOWN = frozenset({"corner", "corner2", "corner3", "corner4"})
-# Scripted experts need 32–173 steps (MT50, docs/metaworld.md); 250 leaves a learned
+# Scripted experts mostly need 30–200 steps (MT50, docs/metaworld.md); 300 leaves a learned
 # policy room to be slower without making failed evaluation episodes very long.
 MAX_EPISODE_STEPS = 300
 FPS = 80  # Meta-World's control rate: timestep 2.5 ms × frame_skip 5
