@@ -209,6 +209,18 @@ def test_policy_xor_server(capsys):
 
 
 @pytest.mark.slow
+def test_same_command_gives_the_same_episodes(tmp_path):
+    """Fixed worker shares and per-worker noise seeds: a rerun into a fresh directory repeats itself."""
+    ckpt = tmp_path / "ckpt"
+    _tiny_policy().save_pretrained(ckpt)
+    common = ["--policy", str(ckpt), "--suite", "reach-v3,push-v3", "--episodes-per-task", "3", "--workers", "2",
+              "--envs-per-worker", "2", "--max-steps", "40", "--no-progress"]
+    for name in ("a", "b"):
+        assert cli.main(["eval", *common, "--out", str(tmp_path / name)]) == 0
+    assert _outcomes(tmp_path / "a") == _outcomes(tmp_path / "b")
+
+
+@pytest.mark.slow
 def test_expert_mt10(tmp_path):
     s = evaluate("expert", "mt10", 5, out_dir=tmp_path, progress=False)
     assert s["success_rate"] > 0.9
