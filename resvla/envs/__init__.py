@@ -22,9 +22,9 @@ def make_env(
 
     camera=None gives state-only observations; full_state gives the 39-d Meta-World state
     (goal included unless goal_in_state=False; always hidden in mw-lang)."""
-    from resvla.envs.lang import PREFIX, LangScene
+    from resvla.envs.lang import PREFIX, scene_for
 
-    scene = LangScene(task) if task.startswith(PREFIX) else None
+    scene = scene_for(task) if task.startswith(PREFIX) else None
     return MetaWorldEnv(
         task,
         camera=camera,

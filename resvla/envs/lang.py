@@ -7,6 +7,10 @@ from the episode seed independently of the named colour, so `mw-lang/reach-blue`
 ignores the instruction succeeds about 1/4 of the time. The task's goal (and the
 scripted expert's goal) is the named candidate. The 39-d state's goal slot is zeroed,
 since it would give the answer away.
+
+Of Meta-World's own same-scene task pairs only faucet-open / faucet-close start from
+the same scene (docs/metaworld.md); they join as `mw-lang/faucet-open|close` with one
+configuration range for both and their goal markers hidden (chance 1/2).
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import mujoco
 import numpy as np
 from gymnasium.spaces import Box
 
-from resvla.envs.instructions import choose
+from resvla.envs.instructions import choose, phrasings
 from resvla.envs.metaworld import Scene
 from resvla.errors import UserError
 
@@ -84,8 +88,36 @@ LAYOUTS: dict[str, Layout] = {
 }
 
 
+# Meta-World task pairs that share a scene: name → {verb: task}. Both draw the object's place
+# from `low`..`high` (faucet-open's range, which lies inside faucet-close's) so that a seed
+# gives the same first frame whichever verb is asked for.
+PAIRS: dict[str, dict] = {
+    "faucet": {
+        "tasks": {"open": "faucet-open-v3", "close": "faucet-close-v3"},
+        "low": (-0.05, 0.8, 0.0),
+        "high": (0.05, 0.85, 0.0),
+        "goal_sites": ("goal_open", "goal_close"),
+        # Each task reports a different point of the handle as "the object" (3 cm apart);
+        # the state shows their midpoint for both, or it would name the task.
+        "object_sites": ("handleStartOpen", "handleStartClose"),
+    },
+}
+
+
 def lang_tasks() -> list[str]:
-    return [f"{PREFIX}{name}-{colour}" for name in LAYOUTS for colour in COLOURS]
+    coloured = [f"{PREFIX}{name}-{colour}" for name in LAYOUTS for colour in COLOURS]
+    return coloured + [f"{PREFIX}{name}-{verb}" for name, p in PAIRS.items() for verb in p["tasks"]]
+
+
+def chance(task: str) -> float:
+    """Success of a policy that ignores the instruction of mw-lang `task` (by construction)."""
+    name = task.removeprefix(PREFIX).rpartition("-")[0]
+    return 1.0 / len(PAIRS[name]["tasks"]) if name in PAIRS else 1.0 / len(COLOURS)
+
+
+def scene_for(task: str) -> Scene:
+    name = task.removeprefix(PREFIX).rpartition("-")[0]
+    return PairScene(task) if name in PAIRS else LangScene(task)
 
 
 def _site_name(colour: str) -> str:
@@ -145,3 +177,37 @@ class LangScene(Scene):
 
     def instruction(self, paraphrase_rng: np.random.Generator | None) -> str:
         return choose(self.layout.templates, paraphrase_rng).format(colour=self.colour)
+
+
+class PairScene(Scene):
+    """One of a same-scene Meta-World pair, e.g. faucet-open vs faucet-close."""
+
+    hides_goal = True
+
+    def __init__(self, task: str):
+        name, _, verb = task.removeprefix(PREFIX).rpartition("-")
+        if name not in PAIRS or verb not in PAIRS[name]["tasks"]:
+            raise UserError(f"unknown mw-lang task {task!r}; choose one of {', '.join(lang_tasks())}")
+        self.pair = PAIRS[name]
+        self.base_task = self.pair["tasks"][verb]
+        self._prev_obj: np.ndarray | None = None
+
+    def setup(self, env) -> None:
+        low, high = np.array(self.pair["low"]), np.array(self.pair["high"])
+        env._random_reset_space = Box(low, high, dtype=np.float64)
+
+    def after_reset(self, env, rng: np.random.Generator) -> None:
+        self._prev_obj = None
+        for site in self.pair["goal_sites"]:
+            env.model.site_rgba[env.model.site(site).id, 3] = 0.0
+
+    def instruction(self, paraphrase_rng: np.random.Generator | None) -> str:
+        return choose(phrasings(self.base_task), paraphrase_rng)
+
+    def exported_state(self, env, raw: np.ndarray) -> np.ndarray:
+        sites = self.pair["object_sites"]
+        obj = np.mean([env.data.site(n).xpos for n in sites], axis=0) - [0.0, 0.0, 0.01]
+        raw[4:7] = obj
+        raw[22:25] = obj if self._prev_obj is None else self._prev_obj  # the previous frame's copy
+        self._prev_obj = obj
+        return raw

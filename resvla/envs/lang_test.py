@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from resvla.envs import make_env
-from resvla.envs.lang import COLOURS, lang_tasks
+from resvla.envs.lang import COLOURS, chance, lang_tasks
 from resvla.envs.metaworld_test import delivered, run_expert
 from resvla.errors import UserError
 
@@ -58,8 +58,25 @@ def test_markers_are_visible_where_they_are():
     assert mw.model.site_rgba[mw.model.site("goal").id, 3] == 0  # Meta-World's own goal is hidden
 
 
+def test_faucet_pair_same_scene_opposite_outcomes():
+    ends = {}
+    for verb in ("open", "close"):
+        env = make_env(f"mw-lang/faucet-{verb}", image_size=48, full_state=True)
+        obs, _ = env.reset(seed=8)
+        ends[verb] = [obs]
+        _, success, last = run_expert(env, seed=8)
+        assert success
+        ends[verb].append(last["observation.state"][4:7])
+    (open0, open_end), (close0, close_end) = ends["open"], ends["close"]
+    for key in ("observation.state", "observation.images.corner2"):  # nothing but the words differ
+        np.testing.assert_array_equal(open0[key], close0[key])
+    assert (open0["task"], close0["task"]) == ("turn the faucet on", "turn the faucet off")
+    assert open_end[0] - close_end[0] > 0.2  # the handle ends on opposite sides
+
+
 def test_names():
-    assert len(lang_tasks()) == 12 and "mw-lang/push-yellow" in lang_tasks()
-    for bad in ("mw-lang/reach-red", "mw-lang/fly-blue", "mw-lang/reach"):
+    assert len(lang_tasks()) == 14 and "mw-lang/push-yellow" in lang_tasks()
+    assert chance("mw-lang/push-yellow") == 0.25 and chance("mw-lang/faucet-open") == 0.5
+    for bad in ("mw-lang/reach-red", "mw-lang/fly-blue", "mw-lang/reach", "mw-lang/faucet-shut"):
         with pytest.raises(UserError):
             make_env(bad)

@@ -102,6 +102,10 @@ class Scene:
     def instruction(self, paraphrase_rng: np.random.Generator | None) -> str:
         raise NotImplementedError
 
+    def exported_state(self, env: Any, raw: np.ndarray) -> np.ndarray:
+        """The 39-d state as the policy sees it (the expert always gets Meta-World's own)."""
+        return raw
+
     # The 39-d state ends with the goal; a scene where language names the goal must hide it.
     hides_goal: bool = False
 
@@ -251,6 +255,8 @@ class MetaWorldEnv(gym.Env):
         raw = self._raw_obs
         if not self.full_state:
             return raw[:4].astype(np.float32)
+        if self.scene is not None:
+            raw = self.scene.exported_state(self._env, raw.copy())
         state = raw.astype(np.float32)
         if not self.goal_in_state:
             state[-3:] = 0.0

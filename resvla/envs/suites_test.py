@@ -8,7 +8,7 @@ from resvla.errors import UserError
 def test_suites():
     assert get_suite("mt10") == list(MT10_V3)
     assert get_suite("mt50") == list(MT50_V3) and len(get_suite("mt50")) == 50
-    assert len(get_suite("mw-lang")) == 12
+    assert len(get_suite("mw-lang")) == 14
     assert get_suite("reach-v3") == ["reach-v3"]
     assert get_suite("push-v3, reach-v3,push-v3,mw-lang/reach-blue") == [
         "push-v3",
