@@ -182,25 +182,38 @@ class ChunkDataset(torch.utils.data.Dataset):
 __all__ = ["ChunkDataset", "ShiftAugment"]
 
 
-def _time_loader(ds: ChunkDataset, batch_size: int, workers: int, batches: int) -> float:
-    """Seconds per batch of a shuffled DataLoader, after one warm-up batch (worker start-up excluded)."""
+def _loader(ds: ChunkDataset, batch_size: int, workers: int):
+    return torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=workers,
+                                       drop_last=True, generator=torch.Generator().manual_seed(0),
+                                       worker_init_fn=_one_thread, persistent_workers=workers > 0)
+
+
+def _one_thread(_):
+    torch.set_num_threads(1)
+
+
+def _per_batch(batches, n: int, step=None, repeats: int = 3) -> float:
+    """Seconds per batch: the best of `repeats` runs of `n` batches, after one warm-up batch (worker
+    start-up excluded). The best run is the one least disturbed by other work on the machine."""
     import time
 
-    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=workers,
-                                         drop_last=True, generator=torch.Generator().manual_seed(0),
-                                         worker_init_fn=lambda _: torch.set_num_threads(1))
-    it = iter(loader)
-    next(it)
-    t0 = time.perf_counter()
-    for _ in range(batches):
-        next(it)
-    return (time.perf_counter() - t0) / batches
+    it = iter(batches)
+    batch = next(it)
+    if step is not None:
+        step(batch)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            batch = next(it)
+            if step is not None:
+                step(batch)
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
 
 
-def _time_train_step(ds: ChunkDataset, batch_size: int, steps: int) -> float:
-    """Seconds per optimizer step of the default pixel ResVLA policy (tiny backbone) on one batch."""
-    import time
-
+def _train_step(ds: ChunkDataset):
+    """One optimizer step of the default ResVLA policy (tiny backbone) sized for the dataset."""
     from resvla.policy import Policy
     from resvla.policy_config import make_config
 
@@ -210,50 +223,52 @@ def _time_train_step(ds: ChunkDataset, batch_size: int, steps: int) -> float:
                       image_keys=tuple(ds.image_keys), image_size=(h, w))
     policy = Policy(cfg, ds.stats).train()
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
-    batch = torch.utils.data.default_collate([ds[i] for i in range(batch_size)])
-    for i in range(steps + 1):
-        if i == 1:
-            t0 = time.perf_counter()
+
+    def step(batch):
         loss, _ = policy.loss(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    return (time.perf_counter() - t0) / steps
+
+    return step
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Measure the loader (python -m resvla.data.chunks DATASET): time per batch, cached vs lazy
-    images and 0 vs 2 workers, with the ±4 px shift, and optionally a training step to compare."""
+    """Measure the loader (python -m resvla.data.chunks DATASET): ms per batch with cached or lazily
+    decoded images and 0 or 2 workers (±4 px shift on), then its share of real training steps."""
     import argparse
+    import itertools
     import time
 
     p = argparse.ArgumentParser(prog="python -m resvla.data.chunks", description=main.__doc__)
     p.add_argument("dataset", help="a LeRobotDataset v3.0 root with at least one camera")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--chunk-size", type=int, default=16)
-    p.add_argument("--batches", type=int, default=30, help="timed batches per setting")
+    p.add_argument("--batches", type=int, default=20, help="timed batches per run (best of 3 runs)")
     p.add_argument("--workers", type=int, nargs="+", default=[0, 2])
-    p.add_argument("--train-steps", type=int, default=10, help="timed policy steps (0: skip)")
+    p.add_argument("--train-steps", type=int, default=4, help="timed steps per run, best of 3 (0: skip)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    aug = ShiftAugment(pad=4)
-    rows = []
+    sets = {}
     for cache in (True, False):
         t0 = time.perf_counter()
-        ds = ChunkDataset(args.dataset, args.chunk_size, augment=aug, cache_images=cache)
-        opened = time.perf_counter() - t0
+        ds = ChunkDataset(args.dataset, args.chunk_size, augment=ShiftAugment(pad=4), cache_images=cache)
+        name = "decoded in memory" if cache else "PNG decoded per item"
+        sets[name] = ds
+        print(f"{name}: opened in {time.perf_counter() - t0:.1f} s ({len(ds)} frames)")
         for workers in args.workers:
-            sec = _time_loader(ds, args.batch_size, workers, args.batches)
-            rows.append((cache, workers, opened, sec))
-            print(f"images {'cached' if cache else 'lazy  '}  workers={workers}  open {opened:6.2f} s  "
-                  f"{sec * 1000:7.1f} ms/batch of {args.batch_size}", flush=True)
+            sec = _per_batch(_loader(ds, args.batch_size, workers), args.batches)
+            print(f"  loader only, workers={workers}: {sec * 1000:.1f} ms per batch of {args.batch_size}", flush=True)
     if args.train_steps:
-        step = _time_train_step(ds, args.batch_size, args.train_steps)
-        print(f"train step (resvla default, tiny backbone, 1 thread): {step * 1000:.1f} ms/step")
-        for cache, workers, _, sec in rows:
-            # With workers the loader overlaps the step, so only the part exceeding it would stall.
-            share = sec / (sec + step) if workers == 0 else max(0.0, sec / 2 - step) / max(sec / 2, step)
-            print(f"  loader share, {'cached' if cache else 'lazy'} images, workers={workers}: {share:.0%}")
+        ds = next(iter(sets.values()))
+        step = _train_step(ds)
+        fixed = torch.utils.data.default_collate([ds[i] for i in range(args.batch_size)])
+        pure = _per_batch(itertools.repeat(fixed), args.train_steps, step)
+        print(f"training step on a fixed batch (resvla default, tiny backbone, 1 thread): {pure * 1000:.0f} ms")
+        for (name, ds), workers in itertools.product(sets.items(), args.workers):
+            total = _per_batch(_loader(ds, args.batch_size, workers), args.train_steps, step)
+            print(f"  with the loader ({name}, workers={workers}): {total * 1000:.0f} ms per step, "
+                  f"loader share {max(0.0, total - pure) / total:.0%}", flush=True)
     return 0
 
 
