@@ -10,6 +10,8 @@ The writer builds everything in a hidden sibling directory and renames it onto `
 
 from __future__ import annotations
 
+import ctypes
+import glob
 import io
 import json
 import os
@@ -187,6 +189,31 @@ def _full_features(features: dict, video: bool) -> dict:
     return out
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return renameat2(at_fdcwd, os.fsencode(str(a)), at_fdcwd, os.fsencode(str(b)), rename_exchange) == 0
+
+
+def _remove_dead_partials(root: Path) -> None:
+    """Delete `.NAME.partial-PID-*` / `.NAME.old-PID-*` folders left by writers that were killed."""
+    for path in root.parent.glob(f".{glob.escape(root.name)}.*-*-*"):
+        kind, _, rest = path.name[len(root.name) + 2:].partition("-")
+        pid = rest.split("-")[0]
+        if kind not in ("partial", "old") or not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+        except PermissionError:  # alive, another user's
+            pass
+
+
 class DatasetWriter:
     """Write episodes into a LeRobotDataset v3.0 at `root` (replaced atomically by `finalize`).
 
@@ -216,7 +243,8 @@ class DatasetWriter:
         self.data_mb, self.video_mb = data_files_size_in_mb, video_files_size_in_mb
 
         self.root.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.root.parent / f".{self.root.name}.partial-{uuid.uuid4().hex[:8]}"
+        _remove_dead_partials(self.root)
+        self._tmp = self.root.parent / f".{self.root.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self._tmp.mkdir()
         self._columns = {k: self.features[k] for k in self.features if self.features[k]["dtype"] != "video"}
         self._schema = pa.schema(
@@ -451,13 +479,15 @@ class DatasetWriter:
         if self.video:
             self._finish_videos()
         self._write_meta()
-        if self.root.exists():  # swap: old → trash, new → root, drop trash
-            trash = self.root.parent / f".{self.root.name}.old-{uuid.uuid4().hex[:8]}"
+        if not self.root.exists():
+            os.replace(self._tmp, self.root)
+        elif _exchange(self._tmp, self.root):  # one atomic swap; the old dataset is now at _tmp
+            shutil.rmtree(self._tmp, ignore_errors=True)
+        else:  # no renameat2: two renames (a kill between them leaves the old one at .NAME.old-*)
+            trash = self.root.parent / f".{self.root.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             os.replace(self.root, trash)
             os.replace(self._tmp, self.root)
             shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(self._tmp, self.root)
         self._done = True
         return self.root
 

@@ -302,6 +302,10 @@ def test_killed_writer_leaves_no_dataset(tmp_path):
     assert not (tmp_path / "ds").exists()
     with pytest.raises(UserError, match="does not exist"):
         read_dataset(tmp_path / "ds")
+    # The dead writer's partial folder is cleaned up by the next writer of the same dataset.
+    assert [p.name.split("-")[0] for p in tmp_path.iterdir()] == [".ds.partial"]
+    DatasetWriter(tmp_path / "ds", fps=10, robot_type=None, features=FEATURES).abort()
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_killed_writer_keeps_previous_dataset(tmp_path, image_ds):
@@ -313,7 +317,7 @@ def test_killed_writer_keeps_previous_dataset(tmp_path, image_ds):
     # A finished writer replaces it, and leaves no temporary folders behind.
     write_tiny(tmp_path / "ds")
     assert read_dataset(tmp_path / "ds").num_episodes == 3
-    assert sorted(os.listdir(tmp_path))[-1] == "ds" and all(not n.startswith(".ds.old") for n in os.listdir(tmp_path))
+    assert sorted(os.listdir(tmp_path)) == ["ds"]
 
 
 def test_broken_datasets_raise_user_errors(image_ds, tmp_path):
