@@ -1,6 +1,6 @@
 """`resvla eval`: closed-loop evaluation on Meta-World, with 95 % Wilson intervals.
 
-    resvla eval --policy runs/x/checkpoint --suite mt10 --episodes-per-task 20
+    resvla eval --policy runs/x --suite mt10 --episodes-per-task 20      # a run dir or a checkpoint dir
     resvla eval --policy expert --suite mt10        # the scripted expert: the sanity row
 
 Every policy sees the same evaluation seeds (`episode_seed(task, "eval", i)`,
@@ -276,6 +276,8 @@ def _worker_main(spec: WorkerSpec, episodes: list[Episode], results_q, parent_pi
         run_episodes(spec, lambda: next(it, None), lambda rec: results_q.put(("episode", rec)),
                      should_stop=lambda: os.getppid() != parent_pid)  # the parent was killed: stop
         results_q.put(("done", None))
+    except UserError as e:  # e.g. a checkpoint that does not fit the env: one line, no traceback
+        results_q.put(("user_error", str(e)))
     except BaseException:  # noqa: BLE001 — hand every failure to the parent
         results_q.put(("error", traceback.format_exc()))
 
@@ -430,9 +432,14 @@ def _env_settings(cfg, camera: str | None, videos: int) -> tuple[str | None, int
         raise UserError(f"the policy reads {len(cfg.image_keys)} cameras; the Meta-World env renders one")
     if cfg.state_dim not in (0, 4, 39):
         raise UserError(f"the policy expects a {cfg.state_dim}-d state; Meta-World gives 4 (proprio) or 39 (full)")
-    own = cfg.image_keys[0].removeprefix("observation.images.")
+    from resvla.envs.metaworld import CAMERAS
+
+    chosen = camera or cfg.image_keys[0].removeprefix("observation.images.")
+    if chosen not in CAMERAS:  # fail here, not in every worker
+        raise UserError(f"the policy looks through camera {chosen!r}; Meta-World has {', '.join(CAMERAS)} "
+                        f"(--camera picks another)")
     h, w = cfg.image_size
-    return camera or own, max(h, w), cfg.state_dim == 39
+    return chosen, max(h, w), cfg.state_dim == 39
 
 
 def _slug(text: str) -> str:
@@ -466,7 +473,7 @@ def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe:
     if max_steps < 1:
         raise UserError(f"max episode steps must be ≥ 1, got {max_steps}")
     suite = tasks if isinstance(tasks, str) else ",".join(tasks)
-    task_list = get_suite(tasks) if isinstance(tasks, str) else [t for name in tasks for t in get_suite(name)]
+    task_list = get_suite(suite)  # order kept, duplicates dropped
 
     # Resolve the policy: what the workers load, what the env must render, and an id
     # that changes whenever the weights do (a resume must not mix two models).
@@ -610,6 +617,8 @@ def _run_pool(spec: WorkerSpec, pending: list[Episode], workers: int, record: Ca
                 record(payload)
             elif kind == "done":
                 finished += 1
+            elif kind == "user_error":
+                raise UserError(payload)
             else:
                 raise RuntimeError(f"an evaluation worker failed:\n{payload}")
     finally:

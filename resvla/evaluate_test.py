@@ -179,6 +179,16 @@ def test_in_memory_policy_api_keeps_training_mode():
     assert s["overall"]["n"] == 2 and s["overall"]["mean_steps"] == 20 and s["max_steps"] == 20
 
 
+def test_policy_that_does_not_fit_the_env_is_a_clear_error(tmp_path, capsys):
+    from resvla.policy import Policy
+    from resvla.policy_config import make_config
+
+    Policy(make_config("regression", image_keys=("observation.images.wrist",))).save_pretrained(tmp_path / "c")
+    code = cli.main(["eval", "--policy", str(tmp_path / "c"), "--suite", "reach-v3", "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "camera 'wrist'" in err and "Traceback" not in err
+
+
 def _outcomes(out: Path) -> list[tuple]:
     return sorted((r["task"], r["seed"], r["success"], r["steps"], r["return"], r["policy"], r["nfe"])
                   for r in _lines(out))
