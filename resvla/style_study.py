@@ -17,8 +17,13 @@ OUT/table.md; finished stages (datasets, runs) are reused on a rerun.
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
+import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -123,3 +128,143 @@ def measure_demonstrations(style, tasks: Sequence[str], episodes: int, mode_seed
         "modes": float(np.mean([v["modes"] for v in per_task.values()])),
         "steps": float(np.mean([v["steps"] for v in per_task.values() if v["steps"] is not None])),
     }
+
+
+# ---- training the three variants on each style ---------------------------------------------------
+
+
+def make_study(style: str, args) -> experiment.Study:  # noqa: F821 (imported lazily)
+    """One style's study: the experiment pipeline's network, arms and budget, on this style's data."""
+    from resvla import experiment as ex
+
+    return ex.Study(name=f"style-{style}", suite=args.suite, arms=ARMS, seeds=(args.seed,),
+                    demos_per_task=args.demos_per_task, full_state=True, steps=args.steps,
+                    batch_size=args.batch_size, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                    final_episodes=args.eval_episodes)
+
+
+def success_curve(run_dir: Path) -> list[dict]:
+    """Closed-loop success vs step of one run (its eval.jsonl), with 95 % Wilson intervals."""
+    from resvla.experiment import read_jsonl
+    from resvla.metrics import wilson_interval
+    from resvla.train import EVAL_LOG
+
+    points = []
+    for r in sorted(read_jsonl(run_dir / EVAL_LOG), key=lambda r: r["step"]):
+        k, n = round(r["success"] * r["episodes"]), int(r["episodes"])
+        lo, hi = wilson_interval(k, n)
+        points.append({"step": int(r["step"]), "success": k / n, "ci_low": lo, "ci_high": hi, "n": n,
+                       "nfe": r.get("nfe")})
+    return points
+
+
+def run_study(args) -> dict:
+    from resvla import experiment as ex
+    from resvla.collect import collect
+    from resvla.envs import get_suite
+    from resvla.envs.styles import style_config
+
+    out = Path(args.out)
+    tasks = get_suite(args.suite)
+    progress = not args.no_progress
+    results: dict = {"command": " ".join(["python -m resvla.style_study", *sys.argv[1:]]),
+                     "settings": {k: v for k, v in vars(args).items() if k != "no_progress"}, "styles": {}}
+    path = out / "study.json"
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("settings") == results["settings"]:
+            results["styles"] = saved.get("styles", {})
+    out.mkdir(parents=True, exist_ok=True)
+
+    def save():
+        path.write_text(json.dumps(results, indent=2) + "\n")
+
+    t0 = time.perf_counter()
+    jobs, studies = [], {}
+    for name in args.styles:
+        style = style_config(name)
+        entry = results["styles"].setdefault(name, {"style": style.metadata()})
+        if "demos" not in entry:
+            print(f"\n[{name}] measure the demonstrations: {args.measure_episodes} per task", flush=True)
+            entry["demos"] = measure_demonstrations(style, tasks, args.measure_episodes, progress=progress)
+            save()
+        if args.steps == 0:
+            continue
+        root = out / name
+        print(f"[{name}] collect {args.demos_per_task} demos per task", flush=True)
+        data = collect(args.suite, args.demos_per_task, root / "data", camera=None, full_state=True,
+                       workers=args.workers, seed=args.seed, style=style, progress=progress)
+        study = studies[name] = make_study(name, args)
+        jobs += [(f"{name}/{arm}", ex.train_config(study, arm, args.seed, data, ex.run_dir(root, arm, args.seed)))
+                 for arm in ARMS]
+    if jobs:
+        print(f"\ntrain {len(jobs)} runs × {args.steps} steps, {args.workers} at a time; closed-loop eval "
+              f"every {args.eval_every} steps ({args.eval_episodes} episodes per task)", flush=True)
+        ex.train_all(jobs, args.workers, progress)
+        for name in studies:
+            results["styles"][name]["success"] = {
+                arm: success_curve(ex.run_dir(out / name, arm, args.seed)) for arm in ARMS}
+    results["wall_s"] = time.perf_counter() - t0
+    save()
+    return results
+
+
+def table(results: dict) -> str:
+    """One row per style: the demonstrations' numbers, then each variant's success at each step."""
+    from resvla.report import markdown_table
+
+    labels = {"regression": "regression", "pi0": "π0", "resvla-paper": "ResVLA"}
+    steps = sorted({p["step"] for e in results["styles"].values() for c in e.get("success", {}).values()
+                    for p in c})
+    head = ["style", "hf share (k≥3)", "modes", "expert success"]
+    head += [f"{labels[a]} @{s}" for s in steps for a in ARMS]
+    rows = []
+    for name, e in results["styles"].items():
+        d = e["demos"]
+        row = [name, f"{d['hf_share']:.3f}", f"{d['modes']:.1f}", f"{d['expert_success']:.2f}"]
+        for s in steps:
+            for a in ARMS:
+                p = next((p for p in e.get("success", {}).get(a, []) if p["step"] == s), None)
+                row.append(f"{p['success']:.2f}" if p else "–")
+        rows.append(row)
+    return markdown_table(head, rows, "l" + "r" * (len(head) - 1))
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    from resvla.envs.styles import STYLES
+
+    parser.add_argument("--suite", default="mt10", help="tasks (default: mt10)")
+    parser.add_argument("--styles", default=",".join(STYLES), type=lambda s: s.split(","),
+                        help=f"comma list of styles (default: {','.join(STYLES)})")
+    parser.add_argument("--out", default="runs/style_study", help="output directory (default: runs/style_study)")
+    parser.add_argument("--measure-episodes", type=int, default=20,
+                        help="styled demonstrations per task for the demonstration measures (default: 20)")
+    parser.add_argument("--demos-per-task", type=int, default=10, help="training demonstrations per task (default: 10)")
+    parser.add_argument("--steps", type=int, default=3000, help="training steps per run; 0: measure only (default: 3000)")
+    parser.add_argument("--eval-every", type=int, default=1000, help="steps between closed-loop evaluations (default: 1000)")
+    parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task (default: 10)")
+    parser.add_argument("--batch-size", type=int, default=128, help="training batch size (default: 128)")
+    parser.add_argument("--seed", type=int, default=0, help="training and data seed (default: 0)")
+    parser.add_argument("--workers", type=int, default=2, help="parallel runs / collection processes (default: 2)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from resvla.errors import UserError
+
+    parser = argparse.ArgumentParser(prog="python -m resvla.style_study", description=__doc__.split("\n")[0])
+    configure(parser)
+    args = parser.parse_args(argv)
+    try:
+        results = run_study(args)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    text = table(results)
+    (Path(args.out) / "table.md").write_text(f"`{results['command']}`\n\n{text}")
+    print("\n" + text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
