@@ -100,7 +100,6 @@ _KEEP_ENVS = 2
 
 def _init_worker() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's software GL: one render thread per worker
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
 
