@@ -447,6 +447,7 @@ def _report(out: Path, chosen: dict, failures: dict, short: dict, cap: int) -> N
 def configure(parser: argparse.ArgumentParser) -> None:
     from resvla.envs.metaworld import CAMERAS
 
+    parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
     parser.add_argument(
         "--suite", default="mt10", help="mt10, mt50, mw-lang, a task (reach-v3) or a comma list"
     )
