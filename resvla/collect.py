@@ -446,6 +446,7 @@ def _report(out: Path, chosen: dict, failures: dict, short: dict, cap: int) -> N
 
 def configure(parser: argparse.ArgumentParser) -> None:
     from resvla.envs.metaworld import CAMERAS
+    from resvla.envs.styles import STYLES, StyleConfig
 
     parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
     parser.add_argument(
@@ -464,11 +465,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--video", action="store_true", help="store frames as AV1 mp4 instead of PNG")
     parser.add_argument("--workers", type=int, default=2, help="simulator processes")
     parser.add_argument("--seed", type=int, default=0, help="seed family of the training episodes")
+    d = StyleConfig()
     parser.add_argument(
         "--style",
         default="clean",
-        help="demonstration style: clean (the scripted expert) or one of resvla.envs.styles",
+        choices=STYLES,
+        help="demonstration style (resvla/envs/styles.py, docs/styles.md): clean = the scripted expert; "
+        "noisy = OU-perturbed actions the expert corrects; multimodal = a random via-point route per "
+        "episode; mixed = both",
     )
+    parser.add_argument("--style-noise-scale", type=float, default=d.noise_scale,
+                        help="noisy/mixed: stationary std of the OU perturbation (action units)")
+    parser.add_argument("--style-noise-tau", type=float, default=d.noise_tau,
+                        help="noisy/mixed: OU time constant in control steps")
+    parser.add_argument("--style-modes", type=int, default=d.modes,
+                        help="multimodal/mixed: via-points to choose from (left, right, above, …)")
+    parser.add_argument("--style-via-offset", type=float, default=d.via_offset,
+                        help="multimodal/mixed: via-point distance from the start→object line (m)")
     parser.add_argument(
         "--paraphrase", action="store_true", help="give each episode a paraphrased instruction"
     )
@@ -479,6 +492,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--max-steps", type=int, default=None, help="step cap per episode (default: the env's)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _style_from_args(args):
+    from resvla.envs.styles import style_config
+
+    return style_config(args.style, noise_scale=args.style_noise_scale, noise_tau=args.style_noise_tau,
+                        modes=args.style_modes, via_offset=args.style_via_offset)
 
 
 def run(args) -> int:
@@ -492,7 +512,7 @@ def run(args) -> int:
         video=args.video,
         workers=args.workers,
         seed=args.seed,
-        style=args.style,
+        style=_style_from_args(args),
         paraphrase=args.paraphrase,
         max_attempts=args.max_attempts,
         max_episode_steps=args.max_steps,
