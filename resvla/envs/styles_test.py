@@ -49,8 +49,9 @@ def test_noisy_adds_correlated_high_frequency_detail_the_expert_corrects(push, c
     rho = lag1_autocorrelation(perturbation)
     assert abs(rho - np.exp(-1 / style.noise_tau)) < 0.15, rho
     # The gripper is left alone (a dropped object is not "high-frequency detail").
-    assert np.array_equal(np.concatenate([r.actions[:, 3] for r in noisy]),
-                          np.concatenate([r.intended[:, 3] for r in noisy]))
+    assert np.array_equal(
+        np.concatenate([r.actions[:, 3] for r in noisy]), np.concatenate([r.intended[:, 3] for r in noisy])
+    )
 
 
 def test_recorded_actions_are_the_executed_ones(push):
@@ -107,3 +108,26 @@ def test_config_checks_and_metadata():
     assert set(style_config("noisy", noise_scale=0.1).metadata()) == {"name", "noise_scale", "noise_tau"}
     meta = style_config("mixed", modes=2).metadata()
     assert meta["modes"] == 2 and "noise_scale" in meta and "via_offset" in meta
+
+
+def test_collect_style_records_the_styled_actions_and_metadata(tmp_path):
+    """`resvla collect --style noisy`: the parquet holds the perturbed actions of the styled
+    rollout from each recorded seed, and info.json says which style made them."""
+    from resvla.cli import main
+    from resvla.data.format import read_dataset
+
+    out = tmp_path / "ds"
+    assert main(["collect", "--suite", "reach-v3", "--episodes-per-task", "2", "--no-images", "--workers", "1",
+                 "--style", "noisy", "--style-noise-tau", "2", "--out", str(out), "--no-progress"]) == 0
+    ds = read_dataset(out)
+    meta = ds.info["resvla"]
+    style = style_config("noisy", noise_tau=2.0)
+    assert meta["style"] == style.metadata()
+    actions = ds.column("action")
+    env = make_env("reach-v3", camera=None)
+    try:
+        for ep, seed in zip(ds.episodes, meta["episode_seeds"]["reach-v3"]):
+            want = rollout(env, style, seed).actions
+            np.testing.assert_array_equal(actions[ep.from_index:ep.to_index], want)
+    finally:
+        env.close()
