@@ -203,4 +203,3 @@ def rollout(env, style: StyleConfig, seed: int, draw: int = 0, max_steps: int | 
         mode=demo.mode if style.multimodal else None,
         via_steps=demo.via_steps,
     )
-
