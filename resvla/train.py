@@ -97,7 +97,7 @@ class EMA:
     def update(self, policy: nn.Module, step: int) -> None:
         d = min(self.decay, (1 + step) / (10 + step))
         ema = dict(self.model.named_parameters())
-        pairs = [(ema[n], p) for n, p in policy.named_parameters() if p.dtype.is_floating_point]
+        pairs = [(ema[n], p) for n, p in policy.named_parameters() if p.requires_grad]
         torch._foreach_lerp_([e for e, _ in pairs], [p.detach() for _, p in pairs], 1 - d)
         for (_, b_ema), (_, b) in zip(self.model.named_buffers(), policy.named_buffers()):
             b_ema.copy_(b)
@@ -115,10 +115,6 @@ class _LossModule(nn.Module):
 
 
 # ---- data -----------------------------------------------------------------------------------
-
-
-def _sample_seed(seed: int, step: int, position: int) -> int:
-    return int(np.random.SeedSequence([seed, step, position]).generate_state(1)[0])
 
 
 class StepBatches(torch.utils.data.Sampler):
@@ -146,14 +142,16 @@ class StepBatches(torch.utils.data.Sampler):
             e, pos = divmod(step, self.per_epoch)
             if e != epoch:
                 epoch, perm = e, np.random.default_rng([self.seed, e]).permutation(self.n)
-            lo = pos * self.batch_size + self.rank * self.per_rank
-            yield [(int(perm[lo + j]), _sample_seed(self.seed, step, self.rank * self.per_rank + j))
-                   for j in range(self.per_rank)]
+            seeds = np.random.SeedSequence([self.seed, step]).generate_state(self.batch_size, dtype=np.uint64)
+            mine = slice(self.rank * self.per_rank, (self.rank + 1) * self.per_rank)
+            indices = perm[pos * self.batch_size: (pos + 1) * self.batch_size][mine]
+            yield [(int(i), int(s)) for i, s in zip(indices, seeds[mine])]
             step += 1
 
 
 class SeededItems(torch.utils.data.Dataset):
-    """Looks up (index, seed) keys; the item's randomness (augmentation) comes from its seed only."""
+    """Looks up (index, seed) keys; the item's randomness (augmentation, drawn from torch's
+    generator) comes from its seed only."""
 
     def __init__(self, base):
         self.base = base
@@ -163,14 +161,13 @@ class SeededItems(torch.utils.data.Dataset):
 
     def __getitem__(self, key):
         index, seed = key
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            state = np.random.get_state()
-            np.random.seed(seed % 2**32)
-            try:
-                return self.base[index]
-            finally:
-                np.random.set_state(state)
+        # The CPU generator directly: torch.manual_seed also queues CUDA seeding (ms per call).
+        state = torch.get_rng_state()
+        torch.default_generator.manual_seed(seed)
+        try:
+            return self.base[index]
+        finally:
+            torch.set_rng_state(state)
 
 
 def _worker_init(_):
@@ -184,18 +181,35 @@ def wanted_cameras(cfg: tc.TrainConfig) -> tuple[str, ...] | None:
     return tuple(cfg.policy.image_keys) or None
 
 
-def open_dataset(cfg: tc.TrainConfig):
+def uses_feature_cache(policy_cfg: PolicyConfig) -> bool:
+    bb = policy_cfg.backbone
+    return bb.name == "frozen" and bb.frozen.feature_cache and bool(policy_cfg.image_keys)
+
+
+def open_dataset(cfg: tc.TrainConfig, image_keys: tuple[str, ...] | None = None, augment: bool = False):
     from resvla.data.chunks import ChunkDataset, ShiftAugment
 
     if not cfg.dataset:
         raise UserError("no dataset: pass --dataset DIR (a LeRobotDataset v3 root)")
-    wanted = wanted_cameras(cfg)
-    augment = ShiftAugment(pad=4) if cfg.augment else None
-    dataset = ChunkDataset(cfg.dataset, cfg.policy.chunk_size, image_keys=None if wanted is None else list(wanted),
-                           augment=augment)
+    dataset = ChunkDataset(cfg.dataset, cfg.policy.chunk_size, image_keys=None if image_keys is None else list(image_keys),
+                           augment=ShiftAugment(pad=4) if augment else None)
     if not dataset.stats:
         raise UserError(f"{cfg.dataset} has no meta/stats.json: the policy needs it to normalize")
     return dataset
+
+
+def training_items(cfg: tc.TrainConfig, policy, progress: bool):
+    """What the loader draws from: chunks with (augmented) images, or with cached frozen features."""
+    from resvla.features import FeatureCache, WithFeatures, check_cache_settings
+
+    pcfg = policy.config
+    if not uses_feature_cache(pcfg):
+        augment = bool(pcfg.image_keys) if cfg.augment is None else cfg.augment
+        return open_dataset(cfg, pcfg.image_keys, augment=augment and bool(pcfg.image_keys))
+    check_cache_settings(pcfg, bool(cfg.augment))
+    frames = open_dataset(cfg, pcfg.image_keys)
+    cache = FeatureCache.build_or_load(cfg.dataset, policy.backbone, frames, progress=progress)
+    return WithFeatures(open_dataset(cfg, ()), cache)
 
 
 def _camera_keys(features: dict) -> list[str]:
@@ -322,7 +336,7 @@ def read_jsonl(path: str | Path) -> list[dict]:
 # ---- the trainer ------------------------------------------------------------------------------
 
 
-def _make_accelerator(cfg: tc.TrainConfig, find_unused: bool = False):
+def _make_accelerator(cfg: tc.TrainConfig):
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs
 
@@ -332,7 +346,7 @@ def _make_accelerator(cfg: tc.TrainConfig, find_unused: bool = False):
     bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cuda and torch.cuda.is_bf16_supported())
     # cpu=True on a machine without a GPU: otherwise accelerate would not form a gloo group.
     return Accelerator(cpu=not cuda, mixed_precision="bf16" if bf16 else "no",
-                       kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=find_unused)])
+                       kwargs_handlers=[DistributedDataParallelKwargs()])
 
 
 def _policy_diff(saved: PolicyConfig, given: PolicyConfig) -> list[str]:
@@ -342,6 +356,24 @@ def _policy_diff(saved: PolicyConfig, given: PolicyConfig) -> list[str]:
     if saved.cutoff == "energy" and given.cutoff == "energy" and "cutoff_k" in diff:
         diff.remove("cutoff_k")
     return diff
+
+
+def resumable_policy(state: dict, features: dict, given: PolicyConfig, found: Path, dataset: str) -> PolicyConfig:
+    """The checkpoint's policy config, if this dataset and this config can continue it (else UserError)."""
+    try:
+        saved = from_dict(PolicyConfig, state["config"]["policy"])
+    except (ConfigError, KeyError, TypeError) as e:
+        raise UserError(f"{found}: checkpoint from an incompatible config: {e}") from e
+    wrong = [k for k, v in features.items() if getattr(saved, k) != v]
+    if wrong:
+        raise UserError(f"dataset {dataset} does not match the checkpoint {found}: " + "; ".join(
+            f"{k} is {features[k]} in the dataset, {getattr(saved, k)} in the checkpoint" for k in wrong))
+    diff = _policy_diff(saved, given)
+    if diff:
+        raise UserError(f"checkpoint {found} is from an incompatible config: policy "
+                        + ", ".join(f"{k}={getattr(saved, k)!r} there, {getattr(given, k)!r} here" for k in diff)
+                        + "; start a new run to change the policy")
+    return saved
 
 
 class Trainer:
@@ -360,34 +392,24 @@ class Trainer:
             raise UserError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
         self.accelerator = acc = _make_accelerator(cfg)
         self.progress = progress and acc.is_main_process
+        if acc.distributed_type.value not in ("NO", "MULTI_CPU", "MULTI_GPU"):
+            raise UserError(f"resvla train runs single-process or DDP; {acc.distributed_type.value} (sharded "
+                            "optimizer/weights) is not wired into its checkpoints yet: use a DDP config, e.g. "
+                            "configs/accelerate/ddp_gpu.yaml")
 
         # The dataset decides the policy's features; a resumed run must see the same ones.
-        dataset = open_dataset(cfg)
+        dataset = open_dataset(cfg, ())  # metadata, stats and actions only
         features = policy_features(cfg, dataset)
         policy_cfg = _with(cfg.policy, **features)
         state = None
         if resume:
             state = ckpt.read_json(found / ckpt.TRAINING / "state.json")
-            try:
-                saved = from_dict(PolicyConfig, state["config"]["policy"])
-            except (ConfigError, KeyError, TypeError) as e:
-                raise UserError(f"{found}: checkpoint from an incompatible config: {e}") from e
-            wrong = [k for k, v in features.items() if getattr(saved, k) != v]
-            if wrong:
-                raise UserError(f"dataset {cfg.dataset} does not match the checkpoint {found}: " + "; ".join(
-                    f"{k} is {features[k]} in the dataset, {getattr(saved, k)} in the checkpoint" for k in wrong))
-            diff = _policy_diff(saved, policy_cfg)
-            if diff:
-                raise UserError(f"checkpoint {found} is from an incompatible config: policy "
-                                + ", ".join(f"{k}={getattr(saved, k)!r} there, {getattr(policy_cfg, k)!r} here"
-                                            for k in diff) + "; start a new run to change the policy")
-            policy_cfg = saved
+            policy_cfg = resumable_policy(state, features, policy_cfg, found, cfg.dataset)
         elif policy_cfg.variant == "resvla" and policy_cfg.cutoff == "energy":
             k = resolve_energy_cutoff(policy_cfg, dataset, dataset.stats, cfg.seed)
             policy_cfg = _with(policy_cfg, cutoff_k=k)
             acc.print(f"energy cutoff: k={k} modes hold {policy_cfg.energy_fraction:.0%} of the action energy")
         self.cfg = cfg = dataclasses.replace(cfg, policy=policy_cfg)
-        self.dataset = dataset
 
         # Identical initial weights on every process (DDP also broadcasts them); a resume
         # takes the stats from the checkpoint, i.e. those the policy was trained with.
@@ -396,12 +418,14 @@ class Trainer:
         if resume:
             self._load_weights(found)
         self.policy.to(acc.device).train()
+        with acc.main_process_first():  # one process builds a feature cache, the others then load it
+            self.dataset = dataset = training_items(cfg, self.policy, self.progress)
         self.optimizer = torch.optim.AdamW(param_groups(self.policy, cfg.optim), betas=tuple(cfg.optim.betas),
                                            eps=cfg.optim.eps)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, WarmupCosine(
             cfg.optim.warmup_steps, cfg.steps, cfg.optim.min_lr_ratio, cfg.optim.schedule == "cosine"))
         self.ema = EMA(self.policy, cfg.ema.decay) if cfg.ema.enabled else None
-        self.step = 0
+        self.step, self.evaluated_step = 0, None
         if resume:
             self._load_training_state(found, state)
         else:
@@ -438,11 +462,17 @@ class Trainer:
     def _load_training_state(self, found: Path, state: dict) -> None:
         acc = self.accelerator
         tensors = ckpt.load_tensors(found / ckpt.TRAINING / "optimizer.safetensors")
+        settings = [{k: v for k, v in g.items() if k != "params"} for g in self.optimizer.param_groups]
         try:
             self.optimizer.load_state_dict(ckpt.optimizer_from_files(tensors, state["optimizer"]))
         except (ValueError, KeyError) as e:
             raise UserError(f"{found}: checkpoint from an incompatible config (optimizer state: {e})") from e
-        self.scheduler.load_state_dict(state["scheduler"])
+        # The moments and the step count come from the checkpoint; the hyperparameters and the
+        # schedule from this run's config (the same values unless the resume changed them, e.g. steps).
+        saved_schedule = {k: v for k, v in state["scheduler"].items() if k not in ("lr_lambdas", "base_lrs")}
+        self.scheduler.load_state_dict({**self.scheduler.state_dict(), **saved_schedule})
+        for group, mine, base in zip(self.optimizer.param_groups, settings, self.scheduler.base_lrs):
+            group.update({**mine, "lr": base * self.scheduler.lr_lambdas[0](self.scheduler.last_epoch)})
         if self.ema is not None:
             self.ema.model.load_state_dict(ckpt.load_tensors(found / "model.safetensors"))
         self.step = int(state["step"])
@@ -482,7 +512,7 @@ class Trainer:
                     n = len(window["loss"])
                     record = {"step": self.step, "epoch": self.sampler.epoch_of(self.step - 1),
                               **_mean_across(acc, {k: sum(v) / len(v) for k, v in window.items()}),
-                              **{f"lr_{g['name']}": g["lr"] for g in self.optimizer.param_groups if "no_decay" not in g["name"]},
+                              **{k: v[-1] for k, v in window.items() if k.startswith("lr_")},
                               "steps_per_s": n / elapsed, "data_share": data_s / elapsed}
                     self.log.write(TRAIN_LOG, record, "train")
                     bar.set_postfix(loss=f"{record['loss']:.4f}", lr=f"{record.get('lr_heads', 0):.1e}",
@@ -490,13 +520,14 @@ class Trainer:
                     last_record = record
                     window, t_window, data_s = {}, time.perf_counter(), 0.0
                 bar.update(1)
-                if cfg.eval.every and self.step % cfg.eval.every == 0 and self.step < cfg.steps:
+                # evaluate, then checkpoint: a kill during an evaluation repeats it on resume
+                if cfg.eval.every and self.step % cfg.eval.every == 0:
                     self.evaluate()
                 if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0 and self.step < cfg.steps:
                     self.save()
             if self.step < cfg.steps:
                 return last_record
-            if cfg.eval.at_end and not _eval_done(self.run_dir, self.step):
+            if cfg.eval.at_end and self.evaluated_step != self.step:
                 self.evaluate()
             latest = ckpt.latest(self.run_dir)
             if latest is None or latest.name != ckpt.step_name(self.step):
@@ -509,22 +540,25 @@ class Trainer:
     def train_step(self, batch: dict) -> dict[str, float]:
         cfg, acc = self.cfg, self.accelerator
         loss, metrics = self.model(batch)
-        if not torch.isfinite(loss):
-            raise UserError(f"the loss became {loss.item()} at step {self.step + 1}; lower optim.lr_heads / "
-                            "optim.lr_backbone or check the data (the last checkpoint is intact)")
         acc.backward(loss)
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         if cfg.optim.grad_clip > 0:
             grad_norm = acc.clip_grad_norm_(params, cfg.optim.grad_clip)
         else:
             grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
+        # The gradient is averaged over the processes, so every process sees a bad one and stops together.
+        if not (torch.isfinite(grad_norm) and torch.isfinite(loss)):
+            raise UserError(f"the loss became {loss.item()} (gradient norm {float(grad_norm)}) at step "
+                            f"{self.step + 1}; lower optim.lr_heads / optim.lr_backbone or check the data "
+                            "(the last checkpoint is intact)")
+        lrs = {f"lr_{g['name']}": g["lr"] for g in self.optimizer.param_groups if "no_decay" not in g["name"]}
         self.optimizer.step()
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
         if self.ema is not None:
             self.ema.update(self.policy, self.step)
-        return {**{k: float(v) for k, v in metrics.items()}, "grad_norm": float(grad_norm)}
+        return {**{k: float(v) for k, v in metrics.items()}, "grad_norm": float(grad_norm), **lrs}
 
     # -- the policy others see: EMA weights when EMA is on
 
@@ -563,7 +597,7 @@ class Trainer:
     def evaluate(self) -> dict | None:
         """Closed-loop success of the current (EMA) policy; one line in eval.jsonl."""
         acc = self.accelerator
-        summary = None
+        summary, self.evaluated_step = None, self.step
         if acc.is_main_process and self.eval_tasks:
             from resvla.evaluate import evaluate
 
@@ -627,9 +661,9 @@ def _gather(acc, obj) -> list:
 
 def _has_unused_parameters(policy: nn.Module, dataset) -> bool:
     """One probe backward on a real batch: does any trainable parameter get no gradient?"""
-    items = [dataset[i] for i in range(min(2, len(dataset)))]
-    batch = _to_device(torch.utils.data.default_collate(items), policy.device)
     with ckpt.preserved_rng():
+        items = [dataset[i] for i in range(min(2, len(dataset)))]
+        batch = _to_device(torch.utils.data.default_collate(items), policy.device)
         loss, _ = policy.loss(batch)
         loss.backward()
     unused = any(p.grad is None for p in policy.parameters() if p.requires_grad)
@@ -655,26 +689,14 @@ def resolve_eval_suite(cfg: tc.TrainConfig, dataset) -> list[str] | str | None:
 
 
 def dataset_env_tasks(dataset) -> list[str]:
-    """Meta-World task names a dataset was collected on, if its meta/info.json records them."""
-    info = getattr(dataset, "info", None)
-    if info is None:
-        path = Path(dataset.root if hasattr(dataset, "root") else "") / "meta" / "info.json"
-        info = json.loads(path.read_text()) if path.is_file() else {}
-    for node in (info.get("resvla", {}), info):
-        if isinstance(node, dict):
-            for key in ("env_tasks", "tasks", "suite"):
-                value = node.get(key)
-                if isinstance(value, list) and value and all(isinstance(t, str) for t in value):
-                    return list(value)
-                if isinstance(value, str) and value:
-                    from resvla.envs import get_suite
-
-                    return get_suite(value)
+    """Meta-World task names a dataset was collected on (`resvla collect` records them in
+    meta/info.json under "resvla"); empty for other datasets."""
+    path = Path(dataset.root) / "meta" / "info.json"
+    info = json.loads(path.read_text()) if path.is_file() else {}
+    tasks = (info.get("resvla") or {}).get("tasks")
+    if isinstance(tasks, list) and tasks and all(isinstance(t, str) for t in tasks):
+        return list(tasks)
     return []
-
-
-def _eval_done(run_dir: Path, step: int) -> bool:
-    return any(r.get("step") == step for r in read_jsonl(run_dir / EVAL_LOG))
 
 
 def train(cfg: tc.TrainConfig, resume: bool = False, progress: bool = True) -> dict:

@@ -11,7 +11,6 @@ preset name — is written to RUN_DIR/train_config.json and into every checkpoin
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,7 +74,7 @@ class TrainConfig:
     batch_size: int = 64  # global: split evenly over the processes, so 1 and N processes see the same batches
     num_workers: int = 2  # data-loader worker processes per training process
     seed: int = 0
-    augment: bool = True  # random ±4 px image shifts
+    augment: bool | None = None  # random ±4 px image shifts; None: on, unless frozen features are cached
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast on a CUDA GPU that has it
     checkpoint_every: int = 1000  # steps between checkpoints (one is always written at the end)
     keep_checkpoints: int = 0  # keep only the newest K step directories; 0 keeps all
@@ -185,16 +184,3 @@ def load(path: str | Path) -> TrainConfig:
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path} is not valid JSON: {e}") from e
     return from_dict(TrainConfig, data)
-
-
-def changed_keys(a: TrainConfig, b: TrainConfig, prefix: str = "") -> list[str]:
-    """Dotted keys whose values differ between two configs."""
-    out = []
-    for f in dataclasses.fields(a):
-        va, vb = getattr(a, f.name), getattr(b, f.name)
-        key = prefix + f.name
-        if dataclasses.is_dataclass(va) and dataclasses.is_dataclass(vb):
-            out += changed_keys(va, vb, key + ".")
-        elif va != vb:
-            out.append(key)
-    return out

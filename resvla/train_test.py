@@ -272,10 +272,15 @@ def test_cli_train_then_resume_extends_the_run(dataset, tmp_path):
     run = tmp_path / "run"
     args = ["train", "--dataset", str(dataset), "--variant", "pi0", "--steps", "6", "--batch-size", "8",
             "--out", str(run), "--no-progress", *TINY_POLICY, "num_workers=0", "eval.suite=none",
-            "log.tensorboard=false", "log.every=2"]
+            "log.tensorboard=false", "log.every=2", "optim.warmup_steps=2"]
     assert cli_main(args) == 0
     assert cli_main(["train", "--out", str(run), "--resume", "--no-progress", "steps=10"]) == 0
-    assert [r["step"] for r in read_jsonl(run / TRAIN_LOG)] == [2, 4, 6, 8, 10]
+    records = read_jsonl(run / TRAIN_LOG)
+    assert [r["step"] for r in records] == [2, 4, 6, 8, 10]
+    # steps 7-10 follow the extended schedule (cosine over 10 steps), steps 1-6 the original one (over 6)
+    lr = tc.OptimConfig().lr_heads
+    assert records[2]["lr_heads"] == pytest.approx(lr * WarmupCosine(2, 6, 0.1)(5))
+    assert records[4]["lr_heads"] == pytest.approx(lr * WarmupCosine(2, 10, 0.1)(9))
     assert ckpt.latest(run).name == "000010"
     saved = json.loads((run / "train_config.json").read_text())
     assert saved["steps"] == 10 and saved["policy"]["variant"] == "pi0" and saved["policy"]["nfe"] == 10
@@ -347,3 +352,55 @@ def test_sigkill_during_training_then_resume(dataset, tmp_path):
 def test_eval_log_exists_only_when_asked(dataset, tmp_path):
     train(config(dataset, tmp_path / "run", steps=2), progress=False)
     assert not (tmp_path / "run" / EVAL_LOG).exists()
+
+
+def test_periodic_closed_loop_eval_writes_a_curve_and_does_not_shift_training(dataset, tmp_path):
+    """Real Meta-World episodes (state-only policy, reach-v3) at steps 5 and 10; the weights equal a
+    run without evaluation, bit for bit (evaluation runs with the training RNG saved and restored)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    common = ["image_keys=[]", "eval.episodes_per_task=1", "eval.workers=1", "eval.every=5"]
+    with_eval = Trainer(config(dataset, tmp_path / "a", *common, "eval.suite=reach-v3", steps=10), progress=False)
+    with_eval.fit()
+    without = Trainer(config(dataset, tmp_path / "b", *common, "eval.suite=none", steps=10), progress=False)
+    without.fit()
+    curve = read_jsonl(tmp_path / "a" / EVAL_LOG)
+    assert [r["step"] for r in curve] == [5, 10]
+    assert all(r["episodes"] == 1 and 0.0 <= r["success"] <= 1.0 and "reach-v3" in r["per_task"] for r in curve)
+    assert (tmp_path / "a" / "eval" / "000005" / "episodes.jsonl").is_file()
+    for k, v in with_eval.policy.state_dict().items():
+        assert torch.equal(v, without.policy.state_dict()[k]), k
+
+
+def test_batches_are_the_same_on_any_number_of_processes():
+    from resvla.train import StepBatches
+
+    one = iter(StepBatches(100, 8, seed=3, start_step=0))
+    two = [iter(StepBatches(100, 8, seed=3, start_step=0, rank=r, world=2)) for r in range(2)]
+    later = iter(StepBatches(100, 8, seed=3, start_step=20))
+    batches = [next(one) for _ in range(25)]
+    for b in batches:
+        assert next(two[0]) + next(two[1]) == b
+    assert next(later) == batches[20]
+    epoch = [i for b in batches[:12] for i, _ in b]  # 100 // 8 = 12 batches per epoch: no repeats
+    assert len(set(epoch)) == 96
+    assert [i for i, _ in batches[12]] != [i for i, _ in batches[0]]  # a new permutation each epoch
+    with pytest.raises(UserError, match="divide"):
+        StepBatches(100, 9, 0, 0, rank=0, world=2)
+
+
+@pytest.mark.slow
+def test_frozen_backbone_trains_on_cached_features_and_resumes(dataset, tmp_path, monkeypatch):
+    monkeypatch.setenv("RESVLA_CACHE_DIR", str(tmp_path / "cache"))
+    frozen = ["policy.backbone.name=frozen", "augment=false", "checkpoint_every=2"]
+    with pytest.raises(ConfigError, match="exclude each other"):
+        Trainer(config(dataset, tmp_path / "bad", *frozen, "augment=true"), progress=False)
+    trainer = Trainer(config(dataset, tmp_path / "run", *frozen, steps=4), progress=False)
+    item = trainer.dataset[0]
+    assert CAM not in item and any(k.startswith("features.") for k in item)
+    trainer.fit(stop_at=2)
+    resumed = Trainer(config(dataset, tmp_path / "run", *frozen, steps=4), resume=True, progress=False)
+    resumed.fit()
+    # the checkpoint leaves the frozen encoders out, and still loads
+    size = (tmp_path / "run" / "model.safetensors").stat().st_size
+    assert size < 4e6, size  # EfficientNet-Lite0 alone is 4.65 M parameters
+    assert Policy.from_pretrained(tmp_path / "run").config.backbone.name == "frozen"
