@@ -18,11 +18,15 @@ from resvla.nn.backbone import Backbone, Condition
 
 
 def hash_tokenize(texts: list[str], vocab_size: int, max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Lower-cased words → ids in [1, vocab_size) (0 is padding), and a validity mask."""
-    ids = torch.zeros(len(texts), max_len, dtype=torch.long)
-    for i, text in enumerate(texts):
-        words = re.findall(r"[a-z0-9]+", text.lower())[:max_len]
-        for j, word in enumerate(words):
+    """Lower-cased words → ids in [1, vocab_size) (0 is padding), and a validity mask.
+
+    Padded only to the longest instruction in the batch (at least one token): every
+    padding token would cost a key/value projection in each cross-attention block.
+    """
+    words = [re.findall(r"[a-z0-9]+", text.lower())[:max_len] for text in texts]
+    ids = torch.zeros(len(texts), max(1, *map(len, words)) if words else 1, dtype=torch.long)
+    for i, ws in enumerate(words):
+        for j, word in enumerate(ws):
             ids[i, j] = zlib.crc32(word.encode()) % (vocab_size - 1) + 1
     return ids, ids != 0
 
@@ -63,6 +67,6 @@ class TinyBackbone(Backbone):
         ids, mask = hash_tokenize(text, self.vocab_size, self.max_text_tokens)
         ids, mask = ids.to(device), mask.to(device)
         mask[:, 0] = True  # an empty instruction still yields one (padding) token: attention needs one key
-        tokens.append(self.text_embed(ids) + self.text_pos)
+        tokens.append(self.text_embed(ids) + self.text_pos[:, : ids.shape[1]])
         masks.append(mask)
         return Condition(self.norm(torch.cat(tokens, 1)), torch.cat(masks, 1))
