@@ -158,6 +158,14 @@ def success_curve(run_dir: Path) -> list[dict]:
     return points
 
 
+def run_dir(args, style: str, arm: str) -> Path:
+    """One run per (style, arm, budget): another budget trains afresh beside it."""
+    from resvla import experiment as ex
+
+    budget = f"steps{args.steps}-batch{args.batch_size}-eval{args.eval_every}x{args.eval_episodes}"
+    return ex.run_dir(Path(args.out) / style / budget, arm, args.seed)
+
+
 def run_study(args) -> dict:
     from resvla import experiment as ex
     from resvla.collect import collect
@@ -170,10 +178,8 @@ def run_study(args) -> dict:
     results: dict = {"command": " ".join(["python -m resvla.style_study", *sys.argv[1:]]),
                      "settings": {k: v for k, v in vars(args).items() if k != "no_progress"}, "styles": {}}
     path = out / "study.json"
-    if path.exists():
-        saved = json.loads(path.read_text())
-        if saved.get("settings") == results["settings"]:
-            results["styles"] = saved.get("styles", {})
+    # The demonstration measures are kept across reruns that change only the training budget.
+    saved = json.loads(path.read_text()).get("styles", {}) if path.exists() else {}
     out.mkdir(parents=True, exist_ok=True)
 
     def save():
@@ -183,8 +189,11 @@ def run_study(args) -> dict:
     jobs, studies = [], {}
     for name in args.styles:
         style = style_config(name)
-        entry = results["styles"].setdefault(name, {"style": style.metadata()})
-        if "demos" not in entry:
+        measured = {"suite": args.suite, "episodes": args.measure_episodes, "style": style.metadata()}
+        entry = results["styles"][name] = {"style": style.metadata(), "measured": measured}
+        if saved.get(name, {}).get("measured") == measured:
+            entry["demos"] = saved[name]["demos"]
+        else:
             print(f"\n[{name}] measure the demonstrations: {args.measure_episodes} per task", flush=True)
             entry["demos"] = measure_demonstrations(style, tasks, args.measure_episodes, progress=progress)
             save()
@@ -195,7 +204,7 @@ def run_study(args) -> dict:
         data = collect(args.suite, args.demos_per_task, root / "data", camera=None, full_state=True,
                        workers=args.workers, seed=args.seed, style=style, progress=progress)
         study = studies[name] = make_study(name, args)
-        jobs += [(f"{name}/{arm}", ex.train_config(study, arm, args.seed, data, ex.run_dir(root, arm, args.seed)))
+        jobs += [(f"{name}/{arm}", ex.train_config(study, arm, args.seed, data, run_dir(args, name, arm)))
                  for arm in ARMS]
     if jobs:
         print(f"\ntrain {len(jobs)} runs × {args.steps} steps, {args.workers} at a time; closed-loop eval "
@@ -203,7 +212,7 @@ def run_study(args) -> dict:
         ex.train_all(jobs, args.workers, progress)
         for name in studies:
             results["styles"][name]["success"] = {
-                arm: success_curve(ex.run_dir(out / name, arm, args.seed)) for arm in ARMS}
+                arm: success_curve(run_dir(args, name, arm)) for arm in ARMS}
     results["wall_s"] = time.perf_counter() - t0
     save()
     return results
