@@ -32,6 +32,9 @@ from pathlib import Path
 from resvla.errors import UserError
 from resvla.metrics import wilson_interval
 
+# Headless rendering, before anything (metaworld, through collect) imports mujoco.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 # ---- arms: the policies a study compares ------------------------------------------------------
 
 
@@ -68,6 +71,9 @@ class Study:
     demos_per_task: int = 50
     data_seed: int = 0
     full_state: bool = True  # the 39-d Meta-World state (goal included, except in mw-lang)
+    camera: str | None = None  # a camera the policy sees (None: state + instruction only)
+    image_size: int = 96
+    augment: bool = False  # random image shifts (not with the frozen backbone's feature cache)
     steps: int = 5000
     batch_size: int = 128
     lr: float = 1e-3  # heads and the tiny backbone alike: both train from scratch
@@ -111,8 +117,8 @@ def collect_data(study: Study, root: Path, workers: int, progress: bool) -> Path
     """Scripted demonstrations of the study's suite (skipped when `root` already holds them)."""
     from resvla.collect import collect
 
-    collect(study.suite, study.demos_per_task, root, camera=None, full_state=study.full_state,
-            workers=workers, seed=study.data_seed, progress=progress)
+    collect(study.suite, study.demos_per_task, root, camera=study.camera, image_size=study.image_size,
+            full_state=study.full_state, workers=workers, seed=study.data_seed, progress=progress)
     return root
 
 
@@ -126,8 +132,9 @@ def train_config(study: Study, arm: str, seed: int, dataset: Path, run_dir: Path
     a = ARMS[arm]
     policy = [f"policy.{k}={json.dumps(v)}" for k, v in study.policy.items()]
     overrides = [
-        *policy, "image_keys=[]", f"optim.lr_heads={study.lr}", f"optim.lr_backbone={study.lr}",
-        f"optim.warmup_steps={min(500, study.steps // 10)}", "num_workers=0", "augment=false",
+        *policy, "image_keys=[]" if study.camera is None else f'image_keys=["observation.images.{study.camera}"]',
+        f"optim.lr_heads={study.lr}", f"optim.lr_backbone={study.lr}",
+        f"optim.warmup_steps={min(500, study.steps // 10)}", "num_workers=0", f"augment={json.dumps(study.augment)}",
         f"eval.every={study.eval_every}", f"eval.episodes_per_task={study.eval_episodes}", "eval.workers=1",
         f"eval.suite={study.suite}", f"checkpoint_every={study.eval_every}", "keep_checkpoints=2",
         f"log.every={max(1, min(50, study.steps // 100))}", "log.tensorboard=false", *study.train_overrides,
@@ -425,9 +432,13 @@ PRESETS: dict[str, dict] = {
     # H2 (inference): a short residual bridge needs few Euler steps; π0's long one needs many.
     "h2-inference": dict(suite="mt10", arms=ALL_ARMS, steps=10_000, eval_every=2500, eval_episodes=5,
                          final_episodes=20, nfes={a: [1, 2, 4, 10] for a in ALL_ARMS}),
-    # H1 (language): in mw-lang only the instruction names the goal (chance: 1 / candidates).
+    # H1 (language): in mw-lang only the instruction names the goal (chance: 1 / candidates). The
+    # candidate goals are only visible, not in the state: the policy sees the corner2 camera through
+    # the frozen pretrained backbone (features cached once per dataset, so steps cost about what
+    # state-only steps do).
     "h1-lang": dict(suite="mw-lang", arms=ALL_ARMS, steps=10_000, eval_every=2000, eval_episodes=5,
-                    final_episodes=20),
+                    final_episodes=20, camera="corner2", image_size=96,
+                    policy={**CPU_POLICY, "backbone": {"name": "frozen", "width": 64}}),
 }
 QUESTIONS = {
     "h2-learning": "Does ResVLA reach a given success in fewer training steps than π0-style flow and regression?",
@@ -437,12 +448,13 @@ QUESTIONS = {
 
 
 def chance_level(suite: str) -> float | None:
-    """Success of a policy that ignores the instruction in mw-lang: one of the candidate goals."""
-    if suite != "mw-lang":
-        return None
-    from resvla.envs.lang import COLOURS
+    """Mean success, over the suite's mw-lang tasks, of a policy that ignores the instruction
+    (it reaches one of the candidate goals); None when the suite has no mw-lang task."""
+    from resvla.envs import get_suite
+    from resvla.envs.lang import PREFIX, chance
 
-    return 1.0 / len(COLOURS)
+    tasks = [t for t in get_suite(suite) if t.startswith(PREFIX)]
+    return sum(chance(t) for t in tasks) / len(tasks) if tasks else None
 
 
 def write_report(results: dict, out: Path, title: str, question: str, report_name: str = "report.md") -> Path:
@@ -475,7 +487,8 @@ def write_report(results: dict, out: Path, title: str, question: str, report_nam
     seeds = ", ".join(map(str, study["seeds"]))
     lines = [f"# {title}", "", f"**Question.** {question}", "",
              f"Suite `{study['suite']}` · {study['demos_per_task']} scripted demos per task · "
-             f"{'39-d state (goal included) + instruction' if study['full_state'] else 'proprio state + instruction'}"
+             f"{'39-d state' if study['full_state'] else 'proprio state'} + instruction"
+             f"{' + ' + study['camera'] + ' camera' if study.get('camera') else ''}"
              f" · {study['steps']} steps × batch {study['batch_size']} · lr {study['lr']} · seeds {seeds} · "
              f"final eval {study['final_episodes']} episodes per task per seed on the fixed evaluation seeds · "
              f"network {json.dumps(study['policy'])}", "",
@@ -484,8 +497,8 @@ def write_report(results: dict, out: Path, title: str, question: str, report_nam
              "latency per chunk is the median `policy.sample` call at batch 1 (1 thread), "
              "measured after training on this machine.", ""]
     if chance is not None:
-        lines += [f"A policy that ignores the instruction succeeds ≈ {chance:.2f} of the time (1 of "
-                  f"{round(1 / chance)} candidate goals).", ""]
+        lines += [f"A policy that ignores the instruction succeeds ≈ {chance:.2f} of the time (it reaches one "
+                  "of the candidate goals the scene shows; mean over the suite's tasks).", ""]
     if any(curves_.values()):
         lines += ["## Success vs training step", "", curve_table(curves_),
                   f"Periodic evaluation: {study['eval_episodes']} episodes per task per seed, at each arm's "

@@ -86,6 +86,22 @@ def test_rerun_reuses_every_stage_and_other_settings_are_refused(finished, capsy
 def test_presets_and_bad_names():
     s = ex.build_study("h2-inference", seeds=2, steps=100)
     assert s.seeds == (0, 1) and s.nfes_for("pi0") == [1, 2, 4, 10] and s.nfes_for("regression") == [None]
-    assert ex.build_study("h1-lang", seeds=1).suite == "mw-lang" and ex.chance_level("mw-lang") == 0.25
+    assert ex.build_study("h1-lang", seeds=1).suite == "mw-lang" and 0.25 <= ex.chance_level("mw-lang") <= 0.5
+    assert ex.chance_level("mw-lang/reach-blue") == 0.25 and ex.chance_level("reach-v3") is None
     with pytest.raises(UserError):
         ex.build_study("h3", seeds=1)
+
+
+@pytest.mark.slow
+def test_language_study_with_camera_and_frozen_backbone(tmp_path):
+    """h1-lang's path: mw-lang scenes, a camera through the frozen backbone (cached features)."""
+    policy = {**TINY, "backbone": {"name": "frozen", "width": 32}}
+    study = _study(suite="mw-lang/reach-blue,mw-lang/reach-green", arms=("resvla-paper",), nfes={}, steps=4,
+                   eval_every=4, camera="corner2", image_size=96, policy=policy)
+    ex.load_or_save_study(study, tmp_path)
+    results = ex.run_study(study, tmp_path, workers=1, progress=False)
+    report = ex.write_report(results, tmp_path, "lang", "?")
+    cfg = json.loads((ex.run_dir(tmp_path, "resvla-paper", 0) / "train_config.json").read_text())
+    assert cfg["policy"]["image_keys"] == ["observation.images.corner2"] and cfg["policy"]["backbone"]["name"] == "frozen"
+    assert [r["n"] for r in results["rows"]] == [2]
+    assert "ignores the instruction" in report.read_text() and (tmp_path / "success.png").exists()
