@@ -337,8 +337,10 @@ def read_jsonl(path: str | Path) -> list[dict]:
 
 
 def _make_accelerator(cfg: tc.TrainConfig):
+    from datetime import timedelta
+
     from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs
+    from accelerate.utils import DistributedDataParallelKwargs, InitProcessGroupKwargs
 
     cuda = torch.cuda.is_available()
     if cfg.precision == "bf16" and not (cuda and torch.cuda.is_bf16_supported()):
@@ -346,7 +348,8 @@ def _make_accelerator(cfg: tc.TrainConfig):
     bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cuda and torch.cuda.is_bf16_supported())
     # cpu=True on a machine without a GPU: otherwise accelerate would not form a gloo group.
     return Accelerator(cpu=not cuda, mixed_precision="bf16" if bf16 else "no",
-                       kwargs_handlers=[DistributedDataParallelKwargs()])
+                       # the other processes wait at a barrier while the main one evaluates: allow hours
+                       kwargs_handlers=[DistributedDataParallelKwargs(), InitProcessGroupKwargs(timeout=timedelta(hours=3))])
 
 
 def _policy_diff(saved: PolicyConfig, given: PolicyConfig) -> list[str]:
