@@ -51,6 +51,10 @@ class QwenBackboneConfig:
     expert_layers: tuple[int, ...] = ()  # hidden-state layers the flow expert reads
     dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     gradient_checkpointing: bool = False
+    # Image area bounds for Qwen's resize (0: the model's preprocessor_config.json; Qwen3-VL's
+    # min 256² turns a 96 px camera into 64 tokens, Qwen2.5-VL's min 56² into 9).
+    min_pixels: int = 0
+    max_pixels: int = 0
 
 
 @dataclass

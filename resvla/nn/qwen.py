@@ -101,11 +101,15 @@ def smart_resize(height: int, width: int, factor: int, min_pixels: int, max_pixe
 class QwenInputs:
     """(camera images, instructions) → the VLM's keyword inputs, built in torch."""
 
-    def __init__(self, tokenizer, image_processor, chat_template: str, image_token_id: int, n_cameras: int):
+    def __init__(self, tokenizer, image_processor, chat_template: str, image_token_id: int, n_cameras: int,
+                 min_pixels: int = 0, max_pixels: int = 0):
         ip = image_processor
         self.tokenizer, self.chat_template, self.n_cameras = tokenizer, chat_template, n_cameras
         self.patch, self.merge, self.temporal = ip.patch_size, ip.merge_size, ip.temporal_patch_size
-        self.min_pixels, self.max_pixels = ip.size.shortest_edge, ip.size.longest_edge
+        self.min_pixels = min_pixels or ip.size.shortest_edge
+        self.max_pixels = max_pixels or ip.size.longest_edge
+        if self.min_pixels > self.max_pixels:
+            raise ConfigError(f"backbone.qwen: min_pixels {self.min_pixels} exceeds max_pixels {self.max_pixels}")
         self.mean = torch.tensor(ip.image_mean).view(1, 3, 1, 1)
         self.std = torch.tensor(ip.image_std).view(1, 3, 1, 1)
         self.image_token = getattr(tokenizer, "image_token", None) or "<|image_pad|>"
@@ -224,7 +228,7 @@ class QwenBackbone(Backbone):
         tokenizer = AutoTokenizer.from_pretrained(path)
         tokenizer.padding_side = "right"
         self.inputs = QwenInputs(tokenizer, AutoImageProcessor.from_pretrained(path), _chat_template(tokenizer, path),
-                                 config.image_token_id, len(self.image_keys))
+                                 config.image_token_id, len(self.image_keys), qcfg.min_pixels, qcfg.max_pixels)
 
         text_config = config.text_config
         n_layers, dim = text_config.num_hidden_layers, text_config.hidden_size
@@ -257,6 +261,11 @@ class QwenBackbone(Backbone):
         if self.tune == "frozen":
             self.vlm.eval()
         return self
+
+    def pretrained_parameters(self):
+        """The VLM's parameters (LoRA adapters included): the paper gives them their own, smaller
+        learning rate than the freshly initialized projections."""
+        return self.vlm.parameters()
 
     def forward(self, images, text, state, features=None):
         missing = [k for k in self.image_keys if k not in images]

@@ -62,11 +62,13 @@ def hf_processor(model_dir, family):
     return ImageTextProcessor(AutoImageProcessor.from_pretrained(model_dir), tokenizer, chat_template=tokenizer.chat_template)
 
 
-# (image side fed in, exact?): sides already on the patch×merge grid pass unresized.
-@pytest.mark.parametrize("family,side,exact", [("qwen2_5_vl", 56, True), ("qwen2_5_vl", 64, False),
-                                                ("qwen3_vl", 64, True), ("qwen3_vl", 80, False)])
-def test_inputs_match_the_transformers_processor(models, family, side, exact):
-    bb = QwenBackbone(config(models[family], image_size=(side, side)))
+# (image side fed in, min_pixels, exact?): sides already on the patch×merge grid pass unresized;
+# 65536 is Qwen3-VL's own minimum (256²), which upsamples small cameras.
+@pytest.mark.parametrize("family,side,min_pixels,exact", [
+    ("qwen2_5_vl", 56, 0, True), ("qwen2_5_vl", 64, 0, False),
+    ("qwen3_vl", 64, 0, True), ("qwen3_vl", 80, 0, False), ("qwen3_vl", 96, 65536, False)])
+def test_inputs_match_the_transformers_processor(models, family, side, min_pixels, exact):
+    bb = QwenBackbone(config(models[family], image_size=(side, side), min_pixels=min_pixels))
     b = batch(size=side)
     b[CAMS[0]] = b[CAMS[0]].mul(255).round().div(255)  # what uint8 frames become
     b[CAMS[1]] = b[CAMS[1]].mul(255).round().div(255)
@@ -74,7 +76,10 @@ def test_inputs_match_the_transformers_processor(models, family, side, exact):
     proc = hf_processor(models[family], family)
     prompts = [bb.inputs.prompt(t) for t in b["task"]]
     images = [b[k][i].permute(1, 2, 0).mul(255).round().byte().numpy() for i in range(2) for k in CAMS]
-    theirs = proc(text=prompts, images=images, return_tensors="pt", padding=True)
+    size = {"shortest_edge": bb.inputs.min_pixels, "longest_edge": bb.inputs.max_pixels}
+    theirs = proc(text=prompts, images=images, return_tensors="pt", padding=True, images_kwargs={"size": size})
+    if min_pixels:
+        assert theirs["image_grid_thw"][0].tolist() == [1, 16, 16]  # 256² → 64 tokens per camera
     for key in ("input_ids", "attention_mask", "mm_token_type_ids", "image_grid_thw"):
         assert torch.equal(ours[key].long(), theirs[key].long()), key
     assert ours["pixel_values"].shape == theirs["pixel_values"].shape
