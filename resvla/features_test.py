@@ -55,7 +55,7 @@ def test_cache_is_built_then_hit_then_rebuilt_when_stale(dataset, policy, tmp_pa
     assert head.built and head.key != first.key and head[0]["cam"].shape == (4, 1280)
     assert not FeatureCache.build_or_load(dataset, policy.backbone, frames, cache_dir=tmp_path, progress=False).built
 
-    # Same file names and sizes, other pixels: the content hash notices.
+    # One frame's pixels change (same paths, same frame count): the content hash notices.
     changed = tmp_path / "changed"
     episodes = make_episodes(n_episodes=2, length=10)
     write_tiny(changed, episodes)
