@@ -1,10 +1,12 @@
-# Multi-GPU training with DeepSpeed ZeRO-2 and bf16 (the paper: 4 GPUs, DeepSpeed, BFloat16), e.g.
-#   pip install 'resvla[train,vlm]' deepspeed
+# DeepSpeed ZeRO-2 + bf16, the paper's multi-GPU setting (4 GPUs, DeepSpeed, BFloat16).
+# NOTE: `resvla train` refuses DeepSpeed for now (its checkpoints do not hold sharded optimizer
+# state yet); train with configs/accelerate/ddp_gpu.yaml meanwhile. See docs/backbones.md.
+#   pip install deepspeed
 #   accelerate launch --config_file configs/accelerate/deepspeed_zero2.yaml -m resvla.cli train ...
 # ZeRO-2 shards optimizer states and gradients across the GPUs; every GPU keeps the whole model.
 # Under DeepSpeed, accelerate leaves gradient clipping to the engine (accelerator.clip_grad_norm_
 # only reports the norm), so the clip norm lives here: keep it equal to optim.grad_clip (the
-# paper: 1.0). Set num_processes to your GPU count. See docs/backbones.md.
+# paper: 1.0). Set num_processes to your GPU count.
 compute_environment: LOCAL_MACHINE
 distributed_type: DEEPSPEED
 deepspeed_config:
