@@ -272,9 +272,10 @@ class RunLog:
         self.tb = self.wandb = None
         if not enabled:
             return
-        if start_step > 0:  # lines from after the checkpoint we resume from are replayed: drop them
-            for name in (TRAIN_LOG, EVAL_LOG):
-                _truncate_jsonl(run_dir / name, start_step)
+        # Lines from after the checkpoint we resume from are replayed: drop them (all of them when a
+        # run killed before its first checkpoint starts again).
+        for name in (TRAIN_LOG, EVAL_LOG):
+            _truncate_jsonl(run_dir / name, start_step)
         if cfg.log.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -391,7 +392,7 @@ class Trainer:
         found = ckpt.latest(run_dir)
         if resume and found is None:
             raise UserError(f"--resume: {run_dir} holds no checkpoint to resume from")
-        if not resume and (found is not None or (run_dir / TRAIN_LOG).exists()):
+        if not resume and found is not None:
             raise UserError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
         self.accelerator = acc = _make_accelerator(cfg)
         self.progress = progress and acc.is_main_process

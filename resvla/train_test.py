@@ -349,9 +349,13 @@ def test_sigkill_during_training_then_resume(dataset, tmp_path):
     assert _losses(tmp_path / "a") == _losses(tmp_path / "b")
 
 
-def test_eval_log_exists_only_when_asked(dataset, tmp_path):
-    train(config(dataset, tmp_path / "run", steps=2), progress=False)
-    assert not (tmp_path / "run" / EVAL_LOG).exists()
+def test_a_run_killed_before_its_first_checkpoint_starts_again(dataset, tmp_path):
+    run = tmp_path / "run"
+    Trainer(config(dataset, run, steps=20), progress=False).fit(stop_at=4)  # no checkpoint yet
+    assert len(read_jsonl(run / TRAIN_LOG)) == 4 and ckpt.latest(run) is None
+    train(config(dataset, run, steps=2), progress=False)
+    assert [r["step"] for r in read_jsonl(run / TRAIN_LOG)] == [1, 2]
+    assert not (run / EVAL_LOG).exists()
 
 
 def test_periodic_closed_loop_eval_writes_a_curve_and_does_not_shift_training(dataset, tmp_path):
