@@ -66,8 +66,9 @@ class WarmupCosine:
 
 
 def param_groups(policy: nn.Module, optim: tc.OptimConfig) -> list[dict]:
-    """Backbone vs heads (two learning rates) × decayed (matrices, kernels) vs not (biases, norms)."""
-    backbone_ids = {id(p) for p in policy.backbone.parameters()}
+    """Pretrained backbone weights vs everything trained from scratch (two learning rates, as the
+    paper's VLM vs action-model rates) × decayed (matrices, kernels) vs not (biases, norms)."""
+    backbone_ids = {id(p) for p in policy.backbone.pretrained_parameters()}
     groups: dict[tuple[str, bool], list] = {}
     for _, p in policy.named_parameters():
         if not p.requires_grad:

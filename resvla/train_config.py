@@ -24,8 +24,8 @@ from resvla.policy_config import PolicyConfig, make_config
 class OptimConfig:
     """AdamW with two learning rates: the backbone (`policy.backbone`) and everything else."""
 
-    lr_heads: float = 3e-4  # anchor, flow expert, normalizer-free heads
-    lr_backbone: float = 1e-4  # a pretrained backbone usually wants a smaller one
+    lr_heads: float = 3e-4  # everything trained from scratch: anchor, flow expert, backbone projections
+    lr_backbone: float = 1e-4  # pretrained backbone weights (a VLM, its LoRA adapters); tiny has none
     betas: tuple[float, float] = (0.9, 0.95)
     eps: float = 1e-8
     weight_decay: float = 1e-4  # on weight matrices and kernels only, not on biases, norms, embeddings' scales

@@ -21,7 +21,7 @@ from resvla.data.chunks import ChunkDataset
 from resvla.data.format import DatasetWriter
 from resvla.errors import UserError
 from resvla.policy import Policy
-from resvla.train import EVAL_LOG, TRAIN_LOG, Trainer, WarmupCosine, read_jsonl, train
+from resvla.train import EVAL_LOG, TRAIN_LOG, Trainer, WarmupCosine, param_groups, read_jsonl, train
 
 torch.set_num_threads(1)
 CAM = "observation.images.cam"
@@ -101,14 +101,22 @@ def test_warmup_then_cosine_to_the_floor():
 def test_backbone_and_heads_get_their_own_learning_rates(dataset, tmp_path):
     trainer = Trainer(config(dataset, tmp_path / "run", "optim.lr_backbone=1e-5", "optim.lr_heads=1e-3",
                              "optim.warmup_steps=0", "optim.schedule=constant"), progress=False)
+    # the tiny backbone trains from scratch: all of it at the heads' rate
     groups = {g["name"]: g for g in trainer.optimizer.param_groups}
-    backbone = {id(p) for p in trainer.policy.backbone.parameters()}
-    for name, g in groups.items():
-        assert g["lr"] == (1e-5 if name.startswith("backbone") else 1e-3)
-        assert all((id(p) in backbone) == name.startswith("backbone") for p in g["params"])
-        assert g["weight_decay"] == (0.0 if name.endswith("no_decay") else 1e-4)
+    assert all(name.startswith("heads") and g["lr"] == 1e-3 for name, g in groups.items())
     n_params = sum(len(g["params"]) for g in groups.values())
     assert n_params == len([p for p in trainer.policy.parameters() if p.requires_grad])
+    # a backbone with pretrained weights: those, and only those, get lr_backbone
+    policy, optim = trainer.policy, trainer.cfg.optim
+    pretrained = list(policy.backbone.text_embed.parameters())
+    policy.backbone.pretrained_parameters = lambda: pretrained
+    groups = {g["name"]: g for g in param_groups(policy, optim)}
+    ids = {id(p) for p in pretrained}
+    for name, g in groups.items():
+        assert g["lr"] == (1e-5 if name.startswith("backbone") else 1e-3)
+        assert all((id(p) in ids) == name.startswith("backbone") for p in g["params"])
+        assert g["weight_decay"] == (0.0 if name.endswith("no_decay") else 1e-4)
+    assert sum(len(g["params"]) for n, g in groups.items() if n.startswith("backbone")) == len(pretrained)
 
 
 # ---- training, checkpoints, resume --------------------------------------------------------

@@ -53,6 +53,12 @@ class Backbone(nn.Module):
         features (names without the `features.` prefix) or None."""
         raise NotImplementedError
 
+    def pretrained_parameters(self):
+        """Parameters that came pretrained (a VLM, LoRA adapters on it): training gives them
+        `optim.lr_backbone`. Everything trained from scratch, backbone projections included,
+        gets the heads' rate. A from-scratch backbone has none."""
+        return []
+
     @torch.no_grad()
     def precompute(self, images: dict[str, torch.Tensor], text: list[str]) -> dict[str, torch.Tensor] | None:
         """Frozen features worth caching per frame, or None when there are none."""
