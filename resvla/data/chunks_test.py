@@ -1,5 +1,7 @@
 """ChunkDataset on real datasets written to disk: padding at episode ends, validation, augmentation."""
 
+import pickle
+
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -32,6 +34,17 @@ def test_item_layout(tiny):
     np.testing.assert_array_equal(item[CAM].permute(1, 2, 0).mul(255).round().byte().numpy(), episodes[1][CAM][5])
     np.testing.assert_array_equal(item["observation.state"].numpy(), episodes[1]["observation.state"][5])
     assert set(ds.stats) >= {"action", "observation.state", CAM}
+
+
+def test_spawned_loader_workers_get_the_same_items(tiny):
+    """Spawned workers (macOS/Windows default) pickle the dataset."""
+    root, _ = tiny
+    for cache in (True, False):
+        ds = ChunkDataset(root, chunk_size=8, cache_images=cache)
+        clone = pickle.loads(pickle.dumps(ds))
+        for i in (0, 45, 119):
+            a, b = ds[i], clone[i]
+            assert a["task"] == b["task"] and all(torch.equal(a[k], b[k]) for k in a if torch.is_tensor(a[k]))
 
 
 @pytest.mark.parametrize("frame", [0, 30, 32, 33, 39])

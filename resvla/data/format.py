@@ -571,6 +571,16 @@ class StoredDataset:
         self._png: dict[str, list[tuple[pa.Array, pa.Array]]] = {}
         self._frame_episode = np.repeat(np.arange(len(episodes)), [e.length for e in episodes])
 
+    def __getstate__(self):
+        # Parquet file handles cannot be pickled, and spawned DataLoader workers (the default
+        # on macOS and Windows) pickle the dataset: drop them here and reopen on arrival.
+        state = dict(self.__dict__, _pq_files=None, _cache=OrderedDict())
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._pq_files = [pq.ParquetFile(p) for p in self.data_files]
+
     def reopen(self) -> StoredDataset:
         """The same dataset with fresh file handles (for a forked DataLoader worker); PNG bytes
         already held in memory are shared, not read again."""
