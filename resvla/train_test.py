@@ -129,9 +129,10 @@ def test_short_run_loss_falls_and_the_run_dir_loads_as_a_policy(dataset, tmp_pat
     losses = _losses(run)
     assert len(losses) == 10 and losses[-1] < 0.4 * losses[0], losses
     rec = read_jsonl(run / TRAIN_LOG)[-1]
-    for key in ("step", "loss", "fm_loss", "anchor_loss", "grad_norm", "lr_heads", "lr_backbone", "steps_per_s",
+    for key in ("step", "loss", "fm_loss", "anchor_loss", "grad_norm", "lr_heads", "steps_per_s",
                 "data_share", "epoch"):
         assert key in rec, key
+    assert "lr_backbone" not in rec  # the tiny backbone has no pretrained weights, so no such group
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000050", "000100", "last"]
     policy = Policy.from_pretrained(run)  # RUN_DIR itself
