@@ -26,6 +26,7 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -171,6 +172,15 @@ def run_state(cfg) -> str:
     return "resume"
 
 
+def _child_output(log_path: str) -> None:
+    """Send this process's stdout/stderr (file descriptors too: tqdm, warnings) to `log_path`."""
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
+    sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
+
+
 def _train_child(cfg_dict: dict, resume: bool, log_path: str) -> None:
     """A training process: the real `resvla.train.train`, its output in RUN_DIR/train.log."""
     import torch
@@ -180,13 +190,26 @@ def _train_child(cfg_dict: dict, resume: bool, log_path: str) -> None:
     from resvla.train import train
 
     torch.set_num_threads(1)
-    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-    os.dup2(fd, 1)
-    os.dup2(fd, 2)
-    sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
-    sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
+    _child_output(log_path)
     try:
         train(from_dict(tc.TrainConfig, cfg_dict), resume=resume, progress=False)
+    except UserError as e:
+        print(f"error: {e}", flush=True)
+        sys.exit(2)
+
+
+def _eval_child(policy_dir: str, suite: str, episodes: int, nfe: int | None, out_dir: str,
+                max_episode_steps: int | None, log_path: str) -> None:
+    """An evaluation process: `resvla.evaluate.evaluate` in-process (one worker, one thread)."""
+    import torch
+
+    from resvla.evaluate import evaluate
+
+    torch.set_num_threads(1)
+    _child_output(log_path)
+    try:
+        evaluate(policy_dir, suite, episodes, nfe=nfe, workers=1, out_dir=out_dir, progress=False,
+                 max_episode_steps=max_episode_steps)
     except UserError as e:
         print(f"error: {e}", flush=True)
         sys.exit(2)
@@ -197,74 +220,131 @@ def _last_line(path: Path) -> str:
         lines = path.read_text().strip().splitlines()
     except OSError:
         return ""
-    return lines[-1] if lines else ""
+    return lines[-1] if lines else "(no output)"
 
 
-def train_all(jobs: list[tuple[str, object]], workers: int, progress: bool) -> None:
-    """Train every (name, TrainConfig), `workers` at a time in spawned processes (one torch thread
-    each), with one progress bar per run read from its train.jsonl / eval.jsonl."""
+@dataclass
+class Job:
+    """Work for one spawned process; `progress()` (run in the parent) reads its files → (done, postfix)."""
+
+    name: str
+    target: Callable
+    args: tuple
+    log: Path
+    total: int
+    unit: str
+    progress: Callable[[], tuple[int, dict]]
+    after: tuple[str, ...] = ()  # jobs that must finish first
+
+
+def run_jobs(jobs: list[Job], workers: int, progress: bool) -> None:
+    """Run jobs in spawned processes, `workers` at a time, each as soon as the jobs it waits for are done
+    (so a policy's evaluation starts on the core its training frees). One progress bar per job."""
     from tqdm.auto import tqdm
 
-    from resvla.config import to_dict
-    from resvla.train import EVAL_LOG, TRAIN_LOG
-
-    todo = []
-    for name, cfg in jobs:
-        state = run_state(cfg)
-        if state == "done":
-            print(f"  {name}: trained already ({cfg.steps} steps), reusing {cfg.out}")
-            continue
-        if state == "new" and Path(cfg.out).exists():
-            shutil.rmtree(cfg.out)  # killed before its first checkpoint: nothing to keep
-        todo.append((name, cfg, state == "resume"))
-    if not todo:
-        return
-    ctx = mp.get_context("spawn")
-    running: list = []
-    bars = {}
-    pending = list(todo)
+    ctx = mp.get_context("spawn")  # fork after torch/mujoco state is unsafe
+    names = {j.name for j in jobs}
+    pending, running, finished, bars = list(jobs), [], set(), {}
     try:
         while pending or running:
-            while pending and len(running) < max(1, workers):
-                name, cfg, resume = pending.pop(0)
-                Path(cfg.out).mkdir(parents=True, exist_ok=True)
-                log = Path(cfg.out) / "train.log"
-                p = ctx.Process(target=_train_child, args=(to_dict(cfg), resume, str(log)), daemon=False)
+            for job in [j for j in pending if all(a in finished or a not in names for a in j.after)]:
+                if len(running) >= max(1, workers):
+                    break
+                pending.remove(job)
+                job.log.parent.mkdir(parents=True, exist_ok=True)
+                p = ctx.Process(target=job.target, args=(*job.args, str(job.log)))
                 p.start()
-                running.append((name, cfg, p, log))
-                bars[name] = tqdm(total=cfg.steps, desc=f"train {name}", unit="step", disable=not progress,
-                                  dynamic_ncols=True, leave=True)
+                running.append((job, p))
+                bars[job.name] = tqdm(total=job.total, desc=job.name, unit=job.unit, disable=not progress,
+                                      dynamic_ncols=True)
+            if not running:
+                raise RuntimeError(f"jobs wait for each other: {[j.name for j in pending]}")
             time.sleep(1.0)
-            for item in list(running):
-                name, cfg, p, log = item
-                bar = bars[name]
-                rec = read_jsonl(Path(cfg.out) / TRAIN_LOG)
-                evals = read_jsonl(Path(cfg.out) / EVAL_LOG)
-                step = rec[-1]["step"] if rec else 0
-                bar.update(max(0, step - bar.n))
-                post = {}
-                if rec:
-                    post["loss"] = f"{rec[-1].get('loss', float('nan')):.3f}"
-                if evals:
-                    post["success"] = f"{evals[-1]['success']:.2f}@{evals[-1]['step']}"
+            for job, p in list(running):
+                bar = bars[job.name]
+                done, post = job.progress()
+                bar.update(max(0, min(done, job.total) - bar.n))
                 bar.set_postfix(post, refresh=True)
                 if p.exitcode is None:
                     continue
-                running.remove(item)
+                running.remove((job, p))
                 if p.exitcode != 0:
-                    tail = _last_line(log)
-                    raise UserError(f"training {name} failed (exit {p.exitcode}): {tail}; log: {log}")
-                bar.update(max(0, cfg.steps - bar.n))
+                    raise UserError(f"{job.name} failed (exit {p.exitcode}): {_last_line(job.log)}; log: {job.log}")
+                bar.update(max(0, job.total - bar.n))
                 bar.close()
+                finished.add(job.name)
     finally:
-        for _, _, p, _ in running:
+        for _, p in running:
             p.terminate()
             p.join(timeout=10)
         for bar in bars.values():
             bar.close()
 
 
-# ---- stage 3: evaluation ---------------------------------------------------------------------
+def train_jobs(runs: list[tuple[str, object]]) -> list[Job]:
+    """Jobs for the (name, TrainConfig) runs not finished yet (a run with a checkpoint resumes from it)."""
+    from resvla.config import to_dict
+    from resvla.train import EVAL_LOG, TRAIN_LOG
+
+    jobs = []
+    for name, cfg in runs:
+        state = run_state(cfg)
+        if state == "done":
+            print(f"  {name}: trained already ({cfg.steps} steps), reusing {cfg.out}", flush=True)
+            continue
+        if state == "new" and Path(cfg.out).exists():
+            shutil.rmtree(cfg.out)  # killed before its first checkpoint: nothing to keep
+        run = Path(cfg.out)
+
+        def progress(run=run):
+            rec, evals = read_jsonl(run / TRAIN_LOG), read_jsonl(run / EVAL_LOG)
+            post = {"loss": f"{rec[-1]['loss']:.3f}"} if rec and "loss" in rec[-1] else {}
+            if evals:
+                post["success"] = f"{evals[-1]['success']:.2f}@{evals[-1]['step']}"
+            return (rec[-1]["step"] if rec else 0), post
+
+        jobs.append(Job(f"train {name}", _train_child, (to_dict(cfg), state == "resume"), run / "train.log",
+                        cfg.steps, "step", progress))
+    return jobs
+
+
+def train_all(runs: list[tuple[str, object]], workers: int, progress: bool) -> None:
+    """Train every (name, TrainConfig), `workers` at a time in spawned processes (one torch thread each)."""
+    run_jobs(train_jobs(runs), workers, progress)
+
+
+def eval_dir(out: Path, arm: str, seed: int, nfe: int | None) -> Path:
+    return out / "eval" / arm / f"seed{seed}" / ("default" if nfe is None else f"nfe{nfe}")
+
+
+def eval_jobs(study: Study, out: Path) -> list[Job]:
+    """One job per arm × seed × NFE whose final evaluation is not complete; each waits for its training."""
+    from resvla.evaluate import EPISODES_FILE, load_records
+
+    total = study.final_episodes * len(_tasks(study))
+    jobs = []
+    for seed in study.seeds:
+        for arm in study.arms:
+            for nfe in study.nfes_for(arm):
+                where = eval_dir(out, arm, seed, nfe)
+                episodes = where / EPISODES_FILE
+                if (where / "summary.json").exists() and len(load_records(episodes)) >= total:
+                    continue
+
+                def progress(episodes=episodes):
+                    recs = read_jsonl(episodes)
+                    wins = sum(bool(r.get("success")) for r in recs)
+                    return len(recs), ({"success": f"{wins / len(recs):.2f}"} if recs else {})
+
+                run = run_dir(out, arm, seed)
+                jobs.append(Job(f"eval {arm}/seed{seed} NFE {nfe or 'default'}", _eval_child,
+                                (str(run), study.suite, study.final_episodes, nfe, str(where),
+                                 study.max_episode_steps), where / "eval.log", total, "ep", progress,
+                                after=(f"train {arm}/seed{seed}",)))
+    return jobs
+
+
+# ---- results ----------------------------------------------------------------------------------
 
 
 def _pooled(summaries: list[dict]) -> dict:
@@ -294,8 +374,9 @@ def chunk_latency(policy_dir: Path, dataset: Path, nfe: int | None, repeats: int
     return statistics.median(sample_times(policy, batch, nfe, repeats, 3)) * 1000
 
 
-def evaluate_all(study: Study, out: Path, dataset: Path, workers: int, progress: bool) -> list[dict]:
-    """Final closed-loop evaluation of every arm × seed × NFE on the same evaluation seeds."""
+def collect_results(study: Study, out: Path, dataset: Path) -> list[dict]:
+    """One row per arm × NFE from the finished evaluations (pooled over seeds), with the batch-1
+    latency per chunk measured now, in this process alone."""
     from resvla import checkpoint as ckpt
     from resvla.evaluate import evaluate
 
@@ -305,14 +386,12 @@ def evaluate_all(study: Study, out: Path, dataset: Path, workers: int, progress:
             summaries, latencies = [], []
             for seed in study.seeds:
                 policy_dir = ckpt.resolve_policy_dir(run_dir(out, arm, seed))
-                tag = "default" if nfe is None else f"nfe{nfe}"
-                print(f"  {ARMS[arm].label} · seed {seed} · NFE {nfe or 'default'}: "
-                      f"{study.final_episodes} episodes × {len(_tasks(study))} tasks", flush=True)
+                # Every episode is on disk already: this only reads and summarizes them.
                 summaries.append(evaluate(str(policy_dir), study.suite, study.final_episodes, nfe=nfe,
-                                          workers=workers, out_dir=out / "eval" / arm / f"seed{seed}" / tag,
-                                          progress=progress, max_episode_steps=study.max_episode_steps))
+                                          workers=1, out_dir=eval_dir(out, arm, seed, nfe), progress=False,
+                                          max_episode_steps=study.max_episode_steps))
                 latencies.append(chunk_latency(policy_dir, dataset, nfe))
-            used_nfe = nfe if nfe is not None else summaries[0].get("nfe") or _default_nfe(policy_dir)
+            used_nfe = nfe if nfe is not None else _default_nfe(policy_dir)
             rows.append({"arm": arm, "label": ARMS[arm].label, "variant": ARMS[arm].variant,
                          "nfe": None if ARMS[arm].variant == "regression" else used_nfe,
                          **_pooled(summaries), "ms_per_chunk": sum(latencies) / len(latencies),
@@ -372,19 +451,17 @@ def dataset_dir(out: Path) -> Path:
 
 
 class Stages:
-    """Prints stage headers with elapsed time (and remaining time when estimates are known)."""
+    """Prints numbered stage headers with the time elapsed (and the budget, when there is one)."""
 
-    def __init__(self, total: int, estimates_s: list[float] | None = None):
-        self.total, self.estimates, self.i, self.t0 = total, estimates_s, 0, time.perf_counter()
+    def __init__(self, total: int, budget_s: float | None = None, t0: float | None = None):
+        self.total, self.budget, self.i = total, budget_s, 0
+        self.t0 = time.perf_counter() if t0 is None else t0
 
     def start(self, title: str) -> None:
         self.i += 1
         elapsed = time.perf_counter() - self.t0
-        left = ""
-        if self.estimates:
-            rest = sum(self.estimates[self.i - 1:])
-            left = f" · about {_fmt_s(rest)} left"
-        print(f"\n[{self.i}/{self.total}] {title}  (elapsed {_fmt_s(elapsed)}{left})", flush=True)
+        budget = f" of a {_fmt_s(self.budget)} budget" if self.budget else ""
+        print(f"\n[{self.i}/{self.total}] {title}  (elapsed {_fmt_s(elapsed)}{budget})", flush=True)
 
 
 def _fmt_s(s: float) -> str:
@@ -393,31 +470,34 @@ def _fmt_s(s: float) -> str:
 
 
 def run_study(study: Study, out: Path, workers: int = 2, progress: bool = True,
-              estimates_s: list[float] | None = None, eval_workers: int | None = None) -> dict:
-    """Collect → train → evaluate; returns the results dict (written to OUT/results.json by
-    `write_report`). `workers` training runs go side by side; evaluation uses `eval_workers`
-    processes (default: `workers`)."""
-    t0 = time.perf_counter()
+              budget_s: float | None = None, t0: float | None = None) -> dict:
+    """Collect → train + evaluate → results dict (written to OUT/results.json by `write_report`).
+
+    Training runs and final evaluations share `workers` processes: each evaluation starts as soon
+    as its policy is trained. `budget_s` and `t0` (when the whole command started) only feed the
+    stage headers; every job's bar shows its own ETA."""
+    start = time.perf_counter()
     walls: dict[str, float] = {}
-    stages = Stages(3, estimates_s)
+    stages = Stages(3, budget_s, t0)
     stages.start(f"collect {study.demos_per_task} scripted demos per task of {study.suite}")
-    t = time.perf_counter()
     data = collect_data(study, dataset_dir(out), workers, progress)
-    walls["collect"] = time.perf_counter() - t
+    walls["collect"] = time.perf_counter() - start
 
     runs = [(f"{arm}/seed{seed}", train_config(study, arm, seed, data, run_dir(out, arm, seed)))
             for seed in study.seeds for arm in study.arms]
-    stages.start(f"train {len(runs)} runs × {study.steps} steps (batch {study.batch_size}), "
-                 f"{min(workers, len(runs))} at a time; closed-loop eval every {study.eval_every} steps")
+    n_evals = sum(len(study.nfes_for(a)) for a in study.arms) * len(study.seeds)
+    stages.start(f"train {len(runs)} policies × {study.steps} steps (batch {study.batch_size}) with a closed-loop "
+                 f"eval every {study.eval_every} steps, then {n_evals} final evaluations × {study.final_episodes} "
+                 f"episodes per task on the same seeds; {workers} processes")
     t = time.perf_counter()
-    train_all(runs, workers, progress)
-    walls["train"] = time.perf_counter() - t
+    run_jobs(train_jobs(runs) + eval_jobs(study, out), workers, progress)
+    walls["train_and_evaluate"] = time.perf_counter() - t
 
-    stages.start(f"evaluate: {study.final_episodes} episodes per task, same evaluation seeds for every policy")
+    stages.start("summarize, and time one policy call (batch 1) per policy and NFE")
     t = time.perf_counter()
-    rows = evaluate_all(study, out, data, eval_workers or workers, progress)
-    walls["evaluate"] = time.perf_counter() - t
-    walls["total"] = time.perf_counter() - t0
+    rows = collect_results(study, out, data)
+    walls["summarize"] = time.perf_counter() - t
+    walls["total"] = time.perf_counter() - start
     return {"study": _as_dict(study), "rows": rows, "curves": curves(study, out), "wall_s": walls,
             "dataset": str(data), "runs": {name: cfg.out for name, cfg in runs}}
 

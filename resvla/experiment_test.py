@@ -26,8 +26,7 @@ def _study(**kw):
 def finished(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
     study = ex.load_or_save_study(_study(), out)
-    results = ex.run_study(study, out, workers=2, progress=False, eval_workers=1)
-    print(results["wall_s"])
+    results = ex.run_study(study, out, workers=2, progress=False)
     report = ex.write_report(results, out, "Tiny", "Does it run?")
     return out, study, results, report
 

@@ -28,37 +28,50 @@ from resvla.errors import UserError
 
 ARMS = ("resvla-paper", "pi0")
 NFES = {"resvla-paper": [1, 4], "pi0": [1, 4, 10]}
-DEFAULTS = dict(demos_per_task=50, batch_size=128, eval_episodes=3, final_episodes=20)
-# Share of the time budget given to the training loops (the two runs train side by side, one
-# per core); the rest covers collection, calibration, periodic and final evaluation.
-TRAIN_SHARE = 0.55
+DEFAULTS = dict(demos_per_task=50, batch_size=128, eval_episodes=2, final_episodes=20)
+# Minutes of the budget that do not scale with the step count: collection, calibration, the
+# periodic evaluations, the final evaluations still running after the last training ends, and
+# the summary. Measured on the reference run (docs/experiments.md) on a shared 2-core machine.
+OVERHEAD_MIN = 8.0
+CALIBRATION_STEPS, CALIBRATION_WINDOW = 15, 5
 MIN_STEPS, MAX_STEPS, STEP_QUANTUM = 200, 50_000, 100
 QUESTION = ("With the same data, network, steps and batch, how does ResVLA (anchored residual flow) compare "
             "with the π0-style flow from noise in closed loop, and at what inference cost per NFE?")
 
 
-def calibrate(study: ex.Study, dataset: Path, progress: bool) -> dict[str, float]:
-    """Seconds per training step of each arm: a few steps of the real training loop after warm-up."""
-    from resvla.bench import train_row
+def calibrate(study: ex.Study, dataset: Path, workers: int, progress: bool) -> dict[str, float]:
+    """Seconds per training step of each arm, measured as the real runs will go: the real training
+    loop, the arms side by side in `workers` processes, after a warm-up window."""
+    import statistics
 
-    policy = [f"{k}={json.dumps(v)}" for k, v in study.policy.items()]
+    from resvla.config import apply_overrides, to_dict
+    from resvla.train import TRAIN_LOG
+
     out = {}
     with tempfile.TemporaryDirectory(prefix="resvla-calibrate-") as tmp:
+        jobs = []
         for arm in study.arms:
-            a = ex.ARMS[arm]
-            row = train_row(a.variant, a.preset, dataset, Path(tmp), policy, study.batch_size, window=5,
-                            windows=2, num_workers=0)
-            out[arm] = row["step_ms"] / 1000
+            cfg = apply_overrides(ex.train_config(study, arm, 0, dataset, Path(tmp) / arm), [
+                f"steps={CALIBRATION_STEPS}", "eval.suite=none", "eval.every=0", "eval.at_end=false",
+                "checkpoint_every=0", f"log.every={CALIBRATION_WINDOW}"])
+            jobs.append(ex.Job(f"calibrate {arm}", ex._train_child, (to_dict(cfg), False), Path(tmp) / f"{arm}.log",
+                               CALIBRATION_STEPS, "step", lambda run=Path(cfg.out): (
+                                   (ex.read_jsonl(run / TRAIN_LOG) or [{"step": 0}])[-1]["step"], {})))
+        ex.run_jobs(jobs, workers, progress)
+        for arm in study.arms:
+            recs = [r for r in ex.read_jsonl(Path(tmp) / arm / TRAIN_LOG) if r["step"] > CALIBRATION_WINDOW]
+            out[arm] = statistics.median(1.0 / r["steps_per_s"] for r in recs)
             if progress:
-                print(f"  {a.label}: {row['step_ms']:.0f} ms per step at batch {study.batch_size} "
-                      f"({100 * row['data_share']:.0f} % waiting for data)", flush=True)
+                print(f"  {ex.ARMS[arm].label}: {1000 * out[arm]:.0f} ms per step at batch {study.batch_size} "
+                      f"({100 * statistics.mean(r['data_share'] for r in recs):.0f} % waiting for data)", flush=True)
     return out
 
 
 def fit_steps(step_s: dict[str, float], minutes: float, workers: int, n_runs: int) -> int:
-    """Steps that fill TRAIN_SHARE of the budget, runs side by side on `workers` processes."""
+    """Steps that fill the budget less its fixed part, the runs side by side on `workers` processes
+    (the slowest arm sets the pace: every arm gets the same steps)."""
     rounds = -(-n_runs // max(1, workers))
-    seconds = TRAIN_SHARE * minutes * 60 / rounds
+    seconds = max(0.0, minutes - OVERHEAD_MIN) * 60 / rounds
     steps = int(seconds / max(step_s.values()) // STEP_QUANTUM * STEP_QUANTUM)
     return max(MIN_STEPS, min(MAX_STEPS, steps))
 
@@ -185,7 +198,7 @@ def _plan(args, out: Path, progress: bool) -> ex.Study:
     probe = make_study(MIN_STEPS, args)
     print("\n[0/3] collect the demonstrations and measure a training step of each policy", flush=True)
     data = ex.collect_data(probe, ex.dataset_dir(out), args.workers, progress)
-    step_s = calibrate(probe, data, progress)
+    step_s = calibrate(probe, data, args.workers, progress)
     steps = fit_steps(step_s, args.minutes, args.workers, len(ARMS))
     print(f"  → {steps} steps per policy fit a {args.minutes:g}-minute budget "
           f"(about {steps * max(step_s.values()) / 60:.1f} min of training)", flush=True)
@@ -205,13 +218,8 @@ def run(args: argparse.Namespace) -> int:
           f"budget {args.minutes:g} min)", flush=True)
     study = _plan(args, out, progress)
     plan_s = time.perf_counter() - t0
-    estimates = None
-    calibration = out / "calibration.json"
-    if calibration.exists():  # rough: training from the measured step time, evaluation from what is left
-        step_s = max(json.loads(calibration.read_text())["step_s"].values())
-        train_s = 1.2 * study.steps * step_s * -(-len(ARMS) // args.workers)
-        estimates = [10.0, train_s, max(60.0, args.minutes * 60 - plan_s - train_s)]
-    results = ex.run_study(study, out, workers=args.workers, progress=progress, estimates_s=estimates)
+    results = ex.run_study(study, out, workers=args.workers, progress=progress, budget_s=args.minutes * 60,
+                           t0=t0)
     results["wall_s"] = {"plan": plan_s, **results["wall_s"], "total": time.perf_counter() - t0}
     results["checks"] = checks(results["rows"], results["curves"])
     report = ex.write_report(results, out, f"resvla quickstart: ResVLA vs π0-style on {args.suite}", QUESTION,

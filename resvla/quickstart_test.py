@@ -14,11 +14,12 @@ torch.set_num_threads(1)
 TINY = ["hidden=32", "heads=2", "expert_depth=1", "anchor_depth=1", "anchor_queries=2", "backbone.width=32"]
 
 
-def test_fit_steps_fills_the_training_share_of_the_budget():
+def test_fit_steps_fills_the_budget_less_its_fixed_part():
+    train_min = 20 - quickstart.OVERHEAD_MIN
     steps = quickstart.fit_steps({"resvla-paper": 0.5, "pi0": 0.25}, minutes=20, workers=2, n_runs=2)
-    assert steps == int(quickstart.TRAIN_SHARE * 1200 / 0.5) // 100 * 100  # the slower policy sets the pace
+    assert steps == int(train_min * 60 / 0.5) // 100 * 100  # the slower policy sets the pace
     one_core = quickstart.fit_steps({"resvla-paper": 0.5, "pi0": 0.25}, minutes=20, workers=1, n_runs=2)
-    assert one_core == int(quickstart.TRAIN_SHARE * 600 / 0.5) // 100 * 100  # two rounds one after the other
+    assert one_core == int(train_min * 30 / 0.5) // 100 * 100  # two rounds one after the other
     assert quickstart.fit_steps({"a": 100.0}, 1, 2, 2) == quickstart.MIN_STEPS
 
 
@@ -55,7 +56,7 @@ def test_calibration_times_the_real_training_loop(tmp_path):
     root = bench.build_dataset(tmp_path / "ds", episodes=4, length=40)
     args = argparse.Namespace(suite="reach-v3", episodes_per_task=2, batch_size=8, eval_episodes=1, overrides=TINY)
     study = quickstart.make_study(quickstart.MIN_STEPS, args)
-    step_s = quickstart.calibrate(study, root, progress=False)
+    step_s = quickstart.calibrate(study, root, workers=2, progress=False)
     assert set(step_s) == set(quickstart.ARMS) and all(0 < s < 60 for s in step_s.values())
 
 
