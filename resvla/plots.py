@@ -48,7 +48,7 @@ def nfe_figure(rows: Sequence[dict], path: str | Path | None = None,
     """Like the paper's Fig. 3b: success bars (95 % CI whiskers) grouped by NFE, one colour per
     policy, and latency per chunk as a line per policy on a second axis.
     Rows: label, nfe, success, ci_low, ci_high, ms_per_chunk."""
-    fig = Figure(figsize=(7.2, 4.4), layout="constrained")
+    fig = Figure(figsize=(7.2, 4.8), layout="constrained")
     ax = fig.add_subplot()
     lat = ax.twinx()
     nfes = sorted({r["nfe"] for r in rows})
@@ -72,7 +72,8 @@ def nfe_figure(rows: Sequence[dict], path: str | Path | None = None,
     ax.grid(axis="y", alpha=0.3)
     handles = ax.get_legend_handles_labels()
     more = lat.get_legend_handles_labels()
-    ax.legend(handles[0] + more[0], handles[1] + more[1], loc="upper left", fontsize=8, ncol=2)
+    fig.legend(handles[0] + more[0], handles[1] + more[1], loc="outside lower center", fontsize=8,
+               ncol=max(2, len(labels)))
     if path is not None:
         fig.savefig(path, dpi=120)
     return fig
