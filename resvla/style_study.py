@@ -166,6 +166,21 @@ def run_dir(args, style: str, arm: str) -> Path:
     return ex.run_dir(Path(args.out) / style / budget, arm, args.seed)
 
 
+def final_success(run: Path, args, progress: bool) -> dict:
+    """The final checkpoint on `final_episodes` evaluation seeds per task (resumable in RUN/final)."""
+    from resvla import checkpoint as ckpt
+    from resvla.evaluate import evaluate
+    from resvla.metrics import wilson_interval
+
+    print(f"  final evaluation of {run}: {args.final_episodes} episodes per task", flush=True)
+    s = evaluate(str(ckpt.resolve_policy_dir(run)), args.suite, args.final_episodes, workers=args.workers,
+                 out_dir=run / f"final{args.final_episodes}", progress=progress)
+    k, n = s["overall"]["successes"], s["overall"]["n"]
+    lo, hi = wilson_interval(k, n)
+    return {"step": args.steps, "success": k / n, "ci_low": lo, "ci_high": hi, "n": n, "nfe": s.get("nfe"),
+            "per_task": {t: v["rate"] for t, v in s["per_task"].items()}}
+
+
 def run_study(args) -> dict:
     from resvla import experiment as ex
     from resvla.collect import collect
@@ -213,28 +228,38 @@ def run_study(args) -> dict:
         for name in studies:
             results["styles"][name]["success"] = {
                 arm: success_curve(run_dir(args, name, arm)) for arm in ARMS}
+        if args.final_episodes:
+            for name in studies:
+                results["styles"][name]["final"] = {
+                    arm: final_success(run_dir(args, name, arm), args, progress) for arm in ARMS}
+                save()
     results["wall_s"] = time.perf_counter() - t0
     save()
     return results
 
 
 def table(results: dict) -> str:
-    """One row per style: the demonstrations' numbers, then each variant's success at each step."""
-    from resvla.report import markdown_table
+    """One row per style: the demonstrations' numbers, then each variant's success at each evaluated
+    step (one cell, steps in order) and, when measured, its final success with the 95 % interval."""
+    from resvla.report import markdown_table, rate_cell
 
     labels = {"regression": "regression", "pi0": "π0", "resvla-paper": "ResVLA"}
-    steps = sorted({p["step"] for e in results["styles"].values() for c in e.get("success", {}).values()
-                    for p in c})
-    head = ["style", "hf share (k≥3)", "modes", "expert success"]
-    head += [f"{labels[a]} @{s}" for s in steps for a in ARMS]
+    entries = results["styles"]
+    steps = sorted({p["step"] for e in entries.values() for c in e.get("success", {}).values() for p in c})
+    final_n = next((f["n"] for e in entries.values() for f in e.get("final", {}).values()), None)
+    at = "/".join(map(str, steps))
+    head = ["style", "hf share (k≥3)", "modes", "expert success", *(f"{labels[a]} @{at}" for a in ARMS)]
+    if final_n:
+        head += [f"{labels[a]} final ({final_n} ep)" for a in ARMS]
     rows = []
-    for name, e in results["styles"].items():
+    for name, e in entries.items():
         d = e["demos"]
         row = [name, f"{d['hf_share']:.3f}", f"{d['modes']:.1f}", f"{d['expert_success']:.2f}"]
-        for s in steps:
-            for a in ARMS:
-                p = next((p for p in e.get("success", {}).get(a, []) if p["step"] == s), None)
-                row.append(f"{p['success']:.2f}" if p else "–")
+        for a in ARMS:
+            curve = {p["step"]: p["success"] for p in e.get("success", {}).get(a, [])}
+            row.append(" · ".join(f"{curve[s]:.2f}" if s in curve else "–" for s in steps) if curve else "–")
+        if final_n:
+            row += [rate_cell(e["final"][a]) if a in e.get("final", {}) else "–" for a in ARMS]
         rows.append(row)
     return markdown_table(head, rows, "l" + "r" * (len(head) - 1))
 
@@ -252,6 +277,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=3000, help="training steps per run; 0: measure only (default: 3000)")
     parser.add_argument("--eval-every", type=int, default=1000, help="steps between closed-loop evaluations (default: 1000)")
     parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task (default: 10)")
+    parser.add_argument("--final-episodes", type=int, default=0,
+                        help="also evaluate each final checkpoint on this many episodes per task (default: 0, off)")
     parser.add_argument("--batch-size", type=int, default=128, help="training batch size (default: 128)")
     parser.add_argument("--seed", type=int, default=0, help="training and data seed (default: 0)")
     parser.add_argument("--workers", type=int, default=2, help="parallel runs / collection processes (default: 2)")

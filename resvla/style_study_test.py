@@ -45,14 +45,18 @@ def test_count_modes_counts_separated_clusters_with_enough_mass():
     assert count_modes(np.concatenate([pts[:20], [[0.5, 0.5, 0.5]]])) == 2
 
 
-def test_table_has_a_row_per_style_and_a_column_per_variant_and_step():
+def test_table_has_a_row_per_style_and_a_cell_per_variant():
     curve = [{"step": 100, "success": 0.5}, {"step": 200, "success": 0.75}]
+    final = {"step": 200, "success": 0.8, "ci_low": 0.7, "ci_high": 0.9, "n": 100}
     results = {"styles": {
         "clean": {"demos": {"hf_share": 0.02, "modes": 1.0, "expert_success": 1.0},
-                  "success": {"regression": curve, "pi0": curve, "resvla-paper": curve[:1]}},
+                  "success": {"regression": curve, "pi0": curve, "resvla-paper": curve[:1]},
+                  "final": {"regression": final, "pi0": final, "resvla-paper": final}},
         "noisy": {"demos": {"hf_share": 0.07, "modes": 1.0, "expert_success": 0.97}},
     }}
     lines = table(results).strip().splitlines()
-    assert len(lines) == 4 and lines[0].count("@200") == 3
-    assert lines[2].split("|")[-2].strip() == "–"  # ResVLA has no point at 200
-    assert "0.070" in lines[3]
+    assert len(lines) == 4 and lines[0].count("@100/200") == 3 and lines[0].count("final (100 ep)") == 3
+    cells = [c.strip() for c in lines[2].split("|")[1:-1]]
+    assert cells[4] == "0.50 · 0.75" and cells[6] == "0.50 · –"  # ResVLA has no point at 200
+    assert cells[7] == "0.80 [0.70, 0.90]"
+    assert "0.070" in lines[3] and lines[3].count("–") == 6
