@@ -358,8 +358,9 @@ def _pooled(summaries: list[dict]) -> dict:
             "ms_per_chunk_eval": sum(chunks) / len(chunks) if chunks else None}
 
 
-def chunk_latency(policy_dir: Path, dataset: Path, nfe: int | None, repeats: int = 20) -> float:
-    """Median ms of one `policy.sample` call at batch 1 (a real observation), after warm-up."""
+def chunk_latency(policy_dir: Path, dataset: Path, nfe: int | None, repeats: int = 50, warmup: int = 10) -> float:
+    """Median ms of one `policy.sample` call at batch 1 (a real observation), after warm-up (the
+    first calls of a fresh process run slow: measured 10 ms instead of 6 with 3 warm-up calls)."""
     import statistics
 
     import torch
@@ -371,7 +372,7 @@ def chunk_latency(policy_dir: Path, dataset: Path, nfe: int | None, repeats: int
     torch.set_num_threads(1)
     policy = Policy.from_pretrained(policy_dir)
     batch = _batch(ChunkDataset(dataset, policy.config.chunk_size, image_keys=list(policy.config.image_keys)), 1)
-    return statistics.median(sample_times(policy, batch, nfe, repeats, 3)) * 1000
+    return statistics.median(sample_times(policy, batch, nfe, repeats, warmup)) * 1000
 
 
 def collect_results(study: Study, out: Path, dataset: Path) -> list[dict]:
