@@ -155,7 +155,7 @@ def train_row(variant: str, preset: str, dataset_root: Path, work: Path, overrid
 
 
 def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, overrides: list[str] = (),
-              nfes: list[int] = (1, 2, 4, 10), batches: list[int] = (1, 32), repeats: int = 20, warmup: int = 3,
+              nfes: list[int] = (1, 2, 4, 10), batches: list[int] = (1, 32), repeats: int = 20, warmup: int = 10,
               train_batch: int = 64, train_window: int = 10, train_windows: int = 3, num_workers: int = 0,
               threads: int = 1, image_size: int = 0, arms=ARMS, progress: bool = True) -> dict:
     """Every measurement, as one JSON-ready dict."""
@@ -255,7 +255,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nfe", type=_ints, default=[1, 2, 4, 10], help="NFE values (default: 1,2,4,10)")
     parser.add_argument("--batch", type=_ints, default=[1, 32], help="inference batch sizes (default: 1,32)")
     parser.add_argument("--repeats", type=int, default=20, help="timed calls per measurement (default: 20)")
-    parser.add_argument("--warmup", type=int, default=3, help="untimed calls first (default: 3)")
+    parser.add_argument("--warmup", type=int, default=10, help="untimed calls first (default: 10)")
     parser.add_argument("--train-batch", type=int, default=64, help="training batch size (default: 64)")
     parser.add_argument("--train-steps", type=int, default=30,
                         help="timed training steps per variant, after 10 warm-up steps (default: 30)")
