@@ -192,12 +192,15 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
             bar.set_postfix(now=f"{name} latency")
             policy = make_policy(variant, preset, dataset, overrides)
             result.setdefault("params", {})[name] = sum(p.numel() for p in policy.parameters())
+            result.setdefault("trainable_params", {})[name] = sum(p.numel() for p in policy.parameters()
+                                                                  if p.requires_grad)
             result["latency"] += latency_rows(policy, name, dataset, list(nfes), list(batches), repeats, warmup)
             bar.update(1)
             bar.set_postfix(now=f"{name} training")
             row = train_row(variant, preset, Path(dataset_root), work, overrides, train_batch, train_window,
                             train_windows, num_workers)
-            result["train"].append({**row, "params": result["params"][name]})
+            result["train"].append({**row, "params": result["params"][name],
+                                    "trainable_params": result["trainable_params"][name]})
             torch.set_num_threads(threads)  # train()'s loader workers must not change ours
             bar.update(1)
         bar.close()
@@ -223,8 +226,8 @@ def markdown(result: dict) -> str:
     lat = markdown_table(["policy", "NFE", *(f"batch {b}: ms per call" for b in batches)], rows,
                          "lr" + "r" * len(batches))
     train = markdown_table(
-        ["policy", "params", "batch", "step (ms)", "samples/s", "data-loading share", "loader workers"],
-        [[r["policy"], f"{r['params']:,}", r["batch_size"], number(r["step_ms"], ".1f"),
+        ["policy", "trainable params", "batch", "step (ms)", "samples/s", "data-loading share", "loader workers"],
+        [[r["policy"], f"{r['trainable_params']:,}", r["batch_size"], number(r["step_ms"], ".1f"),
           number(r["samples_per_s"], ".0f"), f"{100 * r['data_share']:.1f} %", r["num_workers"]]
          for r in result["train"]], "lrrrrrr")
     return "\n".join(head) + "\n**Latency per action chunk** (`policy.sample`)\n\n" + lat + \

@@ -41,6 +41,7 @@ def test_bench_cli_writes_json_with_every_variant_nfe_and_batch(tmp_path, capsys
     for r in result["train"]:
         assert r["batch_size"] == 8 and r["step_ms"] > 0 and 0 <= r["data_share"] < 1
         assert abs(r["samples_per_s"] - 8000 / r["step_ms"]) < 1e-6 and r["params"] == result["params"][r["policy"]]
+        assert 0 < r["trainable_params"] <= r["params"]
     text = capsys.readouterr().out
     assert "Latency per action chunk" in text and "Training step" in text
     assert all(f"| {name} |" in text for name in names)
