@@ -643,7 +643,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="final evaluation episodes per task per seed (default: 20)")
     parser.add_argument("--eval-every", type=int, default=None, help="steps between periodic evaluations")
     parser.add_argument("--workers", type=int, default=2,
-                        help="parallel training runs and evaluation workers (default: 2, one per core)")
+                        help="processes shared by the training runs and the evaluations (default: 2, one per core)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

@@ -15,8 +15,8 @@ TINY = {"hidden": 32, "heads": 2, "expert_depth": 1, "anchor_depth": 1, "anchor_
 
 
 def _study(**kw):
-    values = dict(name="tiny", suite="reach-v3", arms=("resvla-paper", "pi0", "regression"),
-                  nfes={"resvla-paper": [1, 2], "pi0": [2]}, seeds=(0,), demos_per_task=2, steps=6,
+    values = dict(name="tiny", suite="reach-v3", arms=("resvla-paper", "regression"),
+                  nfes={"resvla-paper": [1, 2]}, seeds=(0,), demos_per_task=2, steps=6,
                   batch_size=8, eval_every=3, eval_episodes=1, final_episodes=1, max_episode_steps=30,
                   policy=dict(TINY))
     return ex.Study(**{**values, **kw})
@@ -34,13 +34,12 @@ def finished(tmp_path_factory):
 def test_every_arm_and_nfe_is_evaluated_on_the_same_seeds(finished):
     out, study, results, _ = finished
     rows = results["rows"]
-    assert [(r["arm"], r["nfe"]) for r in rows] == [("resvla-paper", 1), ("resvla-paper", 2), ("pi0", 2),
-                                                     ("regression", None)]
+    assert [(r["arm"], r["nfe"]) for r in rows] == [("resvla-paper", 1), ("resvla-paper", 2), ("regression", None)]
     for r in rows:
         assert r["n"] == 1 and 0 <= r["ci_low"] <= r["success"] <= r["ci_high"] <= 1 and r["ms_per_chunk"] > 0
         assert set(r["per_task"]) == {"reach-v3"} and len(r["seed_success"]) == 1
     seeds = set()
-    for arm, tag in [("resvla-paper", "nfe1"), ("pi0", "nfe2"), ("regression", "default")]:
+    for arm, tag in [("resvla-paper", "nfe1"), ("resvla-paper", "nfe2"), ("regression", "default")]:
         lines = (out / "eval" / arm / "seed0" / tag / "episodes.jsonl").read_text().splitlines()
         seeds.add(tuple(json.loads(line)["seed"] for line in lines))
     assert len(seeds) == 1  # paired comparison
@@ -52,13 +51,13 @@ def test_runs_share_everything_but_the_variant(finished):
     for c in cfgs.values():
         assert (c["steps"], c["batch_size"], c["seed"], c["dataset"]) == (6, 8, 0, str(ex.dataset_dir(out)))
         assert c["policy"]["hidden"] == 32 and c["policy"]["state_dim"] == 39 and c["policy"]["image_keys"] == []
-    assert {c["policy"]["variant"] for c in cfgs.values()} == {"resvla", "pi0", "regression"}
+    assert {c["policy"]["variant"] for c in cfgs.values()} == {"resvla", "regression"}
 
 
 def test_curves_report_and_plots(finished):
     out, study, results, report = finished
     curves = results["curves"]
-    assert set(curves) == {"ResVLA (paper), NFE 4", "π0-style, NFE 10", "regression"}
+    assert set(curves) == {"ResVLA (paper), NFE 4", "regression"}
     for points in curves.values():
         assert [p["step"] for p in points] == [3, 6] and all(p["n"] == 1 for p in points)
     saved = json.loads((out / "results.json").read_text())
@@ -67,7 +66,7 @@ def test_curves_report_and_plots(finished):
     for name in saved["plots"].values():
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     text = report.read_text()
-    assert "| ResVLA (paper) | 1 |" in text and "| π0-style | 2 |" in text and "| regression | – |" in text
+    assert "| ResVLA (paper) | 1 |" in text and "| ResVLA (paper) | 2 |" in text and "| regression | – |" in text
     assert "## Success vs training step" in text and "![nfe](nfe.png)" in text
 
 

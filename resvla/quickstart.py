@@ -171,8 +171,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=DEFAULTS["final_episodes"],
                         help=f"final evaluation episodes per task (default: {DEFAULTS['final_episodes']})")
     parser.add_argument("--workers", type=int, default=2,
-                        help="processes: the two trainings run side by side, evaluation uses this many "
-                             "workers (default: 2, one per core)")
+                        help="processes shared by the trainings and the evaluations: the two policies train "
+                             "side by side, each evaluation starts when a process is free (default: 2, one per core)")
     parser.add_argument("--suite", default="mt10",
                         help="Meta-World suite or task list to learn (default: mt10; e.g. reach-v3 for a "
                              "quick look)")
