@@ -94,7 +94,7 @@ def record_episode(env, demonstrator, seed: int) -> dict:
 
 # ---- workers -------------------------------------------------------------------------------------
 
-_ENVS: OrderedDict = OrderedDict()  # task → (env, demonstrator), per process, a few at a time
+_ENVS: OrderedDict = OrderedDict()  # (task, env settings, style) → (env, demonstrator), per process, a few at a time
 _KEEP_ENVS = 2
 
 
@@ -105,9 +105,13 @@ def _init_worker() -> None:
 
 
 def _env_for(params: dict, task: str):
-    if task in _ENVS:
-        _ENVS.move_to_end(task)
-        return _ENVS[task]
+    # Keyed by everything the env and demonstrator depend on: an in-process collect (workers=1)
+    # may follow another with other settings in the same process.
+    key = (task, params["camera"], params["image_size"], params["full_state"], params["paraphrase"],
+           params["max_episode_steps"], repr(params["_style_obj"]))
+    if key in _ENVS:
+        _ENVS.move_to_end(key)
+        return _ENVS[key]
     from resvla.envs import make_env
 
     env = make_env(
@@ -118,10 +122,10 @@ def _env_for(params: dict, task: str):
         paraphrase=params["paraphrase"],
         max_episode_steps=params["max_episode_steps"],
     )
-    _ENVS[task] = (env, _style(params["_style_obj"])[1](env))
+    _ENVS[key] = (env, _style(params["_style_obj"])[1](env))
     while len(_ENVS) > _KEEP_ENVS:
         _ENVS.popitem(last=False)[1][0].close()
-    return _ENVS[task]
+    return _ENVS[key]
 
 
 def _atomic_write(path: Path, write) -> None:
