@@ -603,10 +603,15 @@ def write_report(results: dict, out: Path, title: str, question: str, report_nam
 
 def build_study(preset: str, seeds: int, steps: int | None = None, episodes_per_task: int | None = None,
                 batch_size: int | None = None, final_episodes: int | None = None,
-                eval_every: int | None = None) -> Study:
+                eval_every: int | None = None, suite: str | None = None) -> Study:
     if preset not in PRESETS:
         raise UserError(f"unknown experiment preset {preset!r}; choose {', '.join(PRESETS)}")
     values = dict(PRESETS[preset])
+    if suite is not None:
+        from resvla.envs import get_suite
+
+        get_suite(suite)  # an unknown name fails now, before any work
+        values["suite"] = suite
     if steps is not None:
         values["steps"] = steps
         values["eval_every"] = eval_every or max(1, steps // 10 if preset == "h2-learning" else steps // 4)
@@ -642,14 +647,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=None,
                         help="final evaluation episodes per task per seed (default: 20)")
     parser.add_argument("--eval-every", type=int, default=None, help="steps between periodic evaluations")
+    parser.add_argument("--suite", default=None,
+                        help="another task list than the preset's (e.g. a few MT10 tasks, or some mw-lang tasks "
+                             "for h1-lang)")
     parser.add_argument("--workers", type=int, default=2,
                         help="processes shared by the training runs and the evaluations (default: 2, one per core)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.workers < 1:
+        raise UserError("--workers must be ≥ 1")
     study = build_study(args.preset, args.seeds, args.steps, args.episodes_per_task, args.batch_size,
-                        args.eval_episodes, args.eval_every)
+                        args.eval_episodes, args.eval_every, args.suite)
     out = Path(args.out or Path("runs") / "experiments" / args.preset)
     load_or_save_study(study, out)
     results = run_study(study, out, workers=args.workers, progress=not args.no_progress)

@@ -103,3 +103,21 @@ def test_language_study_with_camera_and_frozen_backbone(tmp_path):
     assert cfg["policy"]["image_keys"] == ["observation.images.corner2"] and cfg["policy"]["backbone"]["name"] == "frozen"
     assert [r["n"] for r in results["rows"]] == [2]
     assert "ignores the instruction" in report.read_text() and (tmp_path / "success.png").exists()
+
+
+@pytest.mark.slow
+def test_experiment_command_writes_its_report(tmp_path, capsys):
+    from resvla import cli
+
+    out = tmp_path / "h2"
+    argv = ["experiment", "h2-inference", "--suite", "reach-v3", "--seeds", "1", "--steps", "4", "--eval-every",
+            "4", "--episodes-per-task", "2", "--eval-episodes", "1", "--batch-size", "8", "--out", str(out),
+            "--no-progress"]
+    assert cli.main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert len(results["rows"]) == 3 * 4 + 1  # three flow arms × NFE 1, 2, 4, 10, and regression
+    assert set(results["plots"]) == {"success_vs_step", "nfe"}
+    text = (out / "report.md").read_text()
+    assert text.startswith("# Experiment h2-inference") and "NFE" in text
+    assert "| ResVLA (release) | 10 |" in capsys.readouterr().out
+    assert cli.main([*argv[:4], "--seeds", "2", *argv[6:]]) == 2  # other settings into the same OUT
