@@ -187,13 +187,14 @@ def uses_feature_cache(policy_cfg: PolicyConfig) -> bool:
     return bb.name == "frozen" and bb.frozen.feature_cache and bool(policy_cfg.image_keys)
 
 
-def open_dataset(cfg: tc.TrainConfig, image_keys: tuple[str, ...] | None = None, augment: bool = False):
+def open_dataset(cfg: tc.TrainConfig, image_keys: tuple[str, ...] | None = None, augment: bool = False,
+                 progress: bool | None = None):
     from resvla.data.chunks import ChunkDataset, ShiftAugment
 
     if not cfg.dataset:
         raise UserError("no dataset: pass --dataset DIR (a LeRobotDataset v3 root)")
     dataset = ChunkDataset(cfg.dataset, cfg.policy.chunk_size, image_keys=None if image_keys is None else list(image_keys),
-                           augment=ShiftAugment(pad=4) if augment else None)
+                           augment=ShiftAugment(pad=4) if augment else None, progress=progress)
     if not dataset.stats:
         raise UserError(f"{cfg.dataset} has no meta/stats.json: the policy needs it to normalize")
     return dataset
@@ -206,9 +207,10 @@ def training_items(cfg: tc.TrainConfig, policy, progress: bool):
     pcfg = policy.config
     if not uses_feature_cache(pcfg):
         augment = bool(pcfg.image_keys) if cfg.augment is None else cfg.augment
-        return open_dataset(cfg, pcfg.image_keys, augment=augment and bool(pcfg.image_keys))
+        return open_dataset(cfg, pcfg.image_keys, augment=augment and bool(pcfg.image_keys),
+                            progress=None if progress else False)
     check_cache_settings(pcfg, bool(cfg.augment))
-    frames = open_dataset(cfg, pcfg.image_keys)
+    frames = open_dataset(cfg, pcfg.image_keys, progress=None if progress else False)
     cache = FeatureCache.build_or_load(cfg.dataset, policy.backbone, frames, progress=progress)
     return WithFeatures(open_dataset(cfg, ()), cache)
 

@@ -61,7 +61,8 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     def __init__(self, root, chunk_size: int, image_keys: list[str] | None = None,
                  state_key: str | None = STATE, augment: ShiftAugment | None = None,
-                 action_key: str = ACTION, cache_images: bool | None = None):
+                 action_key: str = ACTION, cache_images: bool | None = None,
+                 progress: bool | None = None):
         if int(chunk_size) < 1:
             raise UserError(f"chunk_size must be at least 1, got {chunk_size}")
         self.data: StoredDataset = read_dataset(root)
@@ -103,7 +104,8 @@ class ChunkDataset(torch.utils.data.Dataset):
         if cache_images is None:
             cache_images = self.decoded_image_mb() <= CACHE_LIMIT_MB
         if cache_images:
-            progress = self.data.num_frames >= 5000
+            if progress is None:  # a bar only where decoding takes noticeable time
+                progress = self.data.num_frames >= 5000
             self._images = {k: self.data.images(k, progress=progress) for k in self.image_keys}
         else:
             for k in self.image_keys:
