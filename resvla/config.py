@@ -141,7 +141,8 @@ def apply_overrides(cfg: T, overrides: list[str]) -> T:
     return from_dict(type(cfg), data)
 
 
-def load_json(cls: type[T], path: str | Path) -> T:
+def read_json(path: str | Path) -> dict:
+    """A JSON config file as a dict; a missing, malformed or non-object file is a ConfigError."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -149,4 +150,10 @@ def load_json(cls: type[T], path: str | Path) -> T:
         raise ConfigError(f"config file not found: {path}") from e
     except json.JSONDecodeError as e:
         raise ConfigError(f"config file {path} is not valid JSON: {e}") from e
-    return from_dict(cls, data)
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a JSON object")
+    return data
+
+
+def load_json(cls: type[T], path: str | Path) -> T:
+    return from_dict(cls, read_json(path))

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from resvla.config import ConfigError, apply_overrides, from_dict, to_dict
+from resvla.config import ConfigError, apply_overrides, from_dict, read_json, to_dict
 from resvla.policy_config import PolicyConfig, make_config
 
 
@@ -147,15 +147,7 @@ def build_config(
         return apply_overrides(from_dict(TrainConfig, data), list(overrides))
     data: dict = {}
     if config_file is not None:
-        path = Path(config_file)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError as e:
-            raise ConfigError(f"config file not found: {path}") from e
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"config file {path} is not valid JSON: {e}") from e
-        if not isinstance(data, dict):
-            raise ConfigError(f"config file {path} must hold a JSON object")
+        data = read_json(config_file)
     policy_section = dict(data.pop("policy", None) or {})
     over_variant, overrides = _pop_policy_choice(list(overrides), "variant")
     over_preset, overrides = _pop_policy_choice(overrides, "preset")
