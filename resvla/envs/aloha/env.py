@@ -13,7 +13,8 @@ One episode is a function of one seed: `reset(seed=s)` places the objects as gym
 step cap (300 by default, gym-aloha's). 50 Hz control (2 ms physics, 10 substeps).
 
 `expert_action()` is the scripted expert (`resvla.envs.aloha.expert`): on the first call of an episode it plans
-the episode in the mocap env (~0.3 s) and then replays that joint trajectory, one action per step.
+the episode (~0.4 s; transfer cube in the mocap env, insertion closed loop in a second joint env, see
+`expert.PLANNER`) and then replays that joint trajectory, one action per step.
 """
 
 from __future__ import annotations
@@ -65,7 +66,9 @@ class AlohaEnv(gym.Env):
         self.max_episode_steps = settings.max_episode_steps or MAX_EPISODE_STEPS
         self.fps = FPS
         self._env = sim.make_control_env(self.kind, "joint")
-        self._planner = None  # the mocap env, built on the first expert_action()
+        self.expert_planner = expert.PLANNER[self.kind]  # "mocap" or "joint": where expert_action() plans
+        self._planner = None  # the planner's env, built on the first expert_action()
+        self._planner_mode = None
         self._plan: expert.Plan | None = None
         self._renderer: mujoco.Renderer | None = None
         self._seed: int | None = None
@@ -125,13 +128,14 @@ class AlohaEnv(gym.Env):
     # --- resvla extras ---------------------------------------------------------------
     def expert_action(self) -> np.ndarray:
         """The scripted expert's next action: its joint trajectory for this episode's seed (planned in the
-        mocap env on the first call of an episode), one step per call; the last pose once it has run out."""
+        planner's env on the first call of an episode), one step per call; the last action once it has run out."""
         if self._seed is None:
             raise RuntimeError("call reset() before expert_action()")
         if self._plan is None:
-            if self._planner is None:
-                self._planner = sim.make_control_env(self.kind, "mocap")
-            self._plan = expert.plan(self.kind, self._seed, self._planner)
+            if self._planner is None or self._planner_mode != self.expert_planner:
+                self._planner = sim.make_control_env(self.kind, self.expert_planner)
+                self._planner_mode = self.expert_planner
+            self._plan = expert.plan(self.kind, self._seed, self._planner, planner=self.expert_planner)
         joints = self._plan.joints
         return joints[min(self._t + 1, len(joints) - 1)].astype(np.float32)
 

@@ -6,14 +6,14 @@ import pytest
 pytest.importorskip("gym_aloha")
 pytest.importorskip("dm_control")
 
-from resvla.envs.aloha import SIMULATOR, sim  # noqa: E402
+from resvla.envs.aloha import SIMULATOR, expert, sim  # noqa: E402
 from resvla.envs.aloha.env import AlohaEnv  # noqa: E402
 from resvla.envs.protocol import EnvSettings, Simulator  # noqa: E402
 from resvla.errors import UserError  # noqa: E402
 
-# Seeds the expert succeeds on (measured: docs/aloha.md; transfer cube succeeds on all 30 seeds measured,
-# insertion on 5 of 30).
-GOOD = {"aloha-transfer-cube": (0, 1), "aloha-insertion": (6, 17)}
+# Fixed seeds for the expert (measured, docs/aloha.md: both tasks succeed on all of seeds 0–29; insertion's
+# seeds 0–4 all failed with the old mocap-planned insertion expert, 5/30).
+GOOD = {"aloha-transfer-cube": (0, 1), "aloha-insertion": (0, 1, 2, 3)}
 
 
 def run_expert(env, seed):
@@ -40,6 +40,23 @@ def test_expert_succeeds_and_replay_reproduces_it(task):
         fresh.reset(seed=seed)
         ends = [fresh.step(a)[2] for a in actions]  # terminated, step by step
         assert ends[-1] and not any(ends[:-1])
+
+
+def test_insertion_plan_is_closed_loop_in_the_joint_env():
+    # The insertion is planned in a joint env: the env's replay of the plan is the planned rollout itself, to the
+    # bit, and the peg reaches the pin with both objects held (reward 4).
+    env = AlohaEnv("aloha-insertion", EnvSettings())
+    assert env.expert_planner == "joint"
+    env.reset(seed=5)
+    seen = []
+    plan = expert.plan("insertion", 5, log=lambda t, ph, r: seen.append(ph.data.qpos.copy()))
+    assert plan.planned_success and plan.planner == "joint"
+    for qpos in seen:
+        _, _, terminated, _, _ = env.step(env.expert_action())
+        np.testing.assert_array_equal(env.physics.data.qpos, qpos)
+    assert terminated
+    d = env.physics.named.data
+    assert d.xpos["peg"][2] > 0.05 and d.xpos["socket"][2] > 0.05  # held in the air
 
 
 def test_observation_keys_and_shapes():

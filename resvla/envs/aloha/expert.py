@@ -9,9 +9,15 @@ weld in the mocap env: it is only the planner's tool). The waypoints here are fo
 wrist link), and the phases after a grasp aim at where the held object is now (the cube in the right hand for
 the handover; the peg and socket in the hands for the insertion), read from the simulation every step.
 
-`plan(kind, seed)` rolls the script out in the mocap env and returns the joint trajectory (14-D, gripper
-entries overwritten by the commanded opening, as ACT's `record_sim_episodes.py` does); `AlohaEnv` replays it
-in the joint env, so `expert_action()` is open-loop in the joint env (planned at reset, ~0.3 s).
+`plan(kind, seed)` rolls the script out in the env `PLANNER[kind]` names and returns the joint trajectory
+`AlohaEnv` replays, one action per step (open loop in the replaying env; planned on the first expert_action()):
+
+  mocap (transfer cube, 30/30): `plan_mocap`, ACT's recipe: the mocap env's joint positions, gripper entries
+        overwritten by the commanded opening (ACT's `record_sim_episodes.py`).
+  joint (insertion, 30/30; the mocap plan replayed 5/30): `plan_joint`, the same waypoints rolled out in a second
+        joint env: IK of each waypoint's gripper pose, plus an integral term on the joint error that servos out
+        the position servos' sag, and the final approach aimed every step at the measured peg and socket poses.
+        The actions it sent are the trajectory, so the replay is the planned rollout itself (bit-identical).
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from dm_control.rl.control import PhysicsError
 
 from resvla.envs.aloha import sim
 
@@ -46,14 +53,18 @@ PICK_TILT = 60  # degrees below horizontal, as in ACT's script
 LEFT_PICK = LEFT_HOME @ _rot("y", PICK_TILT)
 RIGHT_PICK = RIGHT_HOME @ _rot("y", PICK_TILT)
 LEFT_HANDOVER = _rot("x", 90)
-PEG_TILT, PEG_DX, PEG_DZ = 60, 0.005, -0.007  # horizontal, fingers closing vertically
+PEG_TILT, PEG_DX = 60, 0.005  # the right gripper tilted 60° down, fingers closing across the peg's width
+# The right fingertips' height above the peg's centre at the grasp, per planner. In the joint env, tips at -7 mm
+# (ACT's depth, kept for the mocap planner) press the finger pads onto the table, whose friction holds the
+# fingers open (measured: they closed only once lifted clear of the peg, 0/6 seeds); 12–20 mm all grasp (30/30).
+PEG_DZ = {"mocap": -0.007, "joint": 0.015}
 
 
 @dataclass
 class Waypoint:
     t: int  # step at which the pose is reached
     tip: object  # fingertip xyz, or a callable(physics) → xyz evaluated on the live state (closed loop)
-    R: np.ndarray
+    R: object  # gripper-link rotation, or a callable(physics) → rotation
     grip: float  # normalized opening: 0 closed, 1 open
 
 
@@ -74,7 +85,7 @@ class Arm:
             self.start = (t, *current)
         t0, tip0, q0, g0 = self.start
         tip1 = np.asarray(wp.tip(physics) if callable(wp.tip) else wp.tip, dtype=np.float64)
-        q1 = _quat(wp.R)
+        q1 = _quat(wp.R(physics) if callable(wp.R) else wp.R)
         if np.dot(q0, q1) < 0:
             q1 = -q1
         f = 1.0 if wp.t <= t0 else min(1.0, (t + 1 - t0) / (wp.t - t0))
@@ -86,7 +97,7 @@ def _body_pos(name):
     return lambda physics: physics.named.data.xpos[name].copy()
 
 
-def _script(kind: str, physics) -> tuple[list[Waypoint], list[Waypoint]]:
+def _script(kind: str, physics, mode: str = "mocap") -> tuple[list[Waypoint], list[Waypoint]]:
     d = physics.data
     if kind == "transfer_cube":
         cube = d.qpos[16:19].copy()
@@ -120,6 +131,7 @@ def _script(kind: str, physics) -> tuple[list[Waypoint], list[Waypoint]]:
     if kind == "insertion":
         peg, socket = d.qpos[16:19].copy(), d.qpos[23:26].copy()
         rpick = RIGHT_HOME @ _rot("y", PEG_TILT)
+        dz = PEG_DZ[mode]
         peg[2], socket[2] = 0.01, 0.02  # resting heights
         meet = np.array([0.0, 0.5, 0.15])
 
@@ -145,9 +157,9 @@ def _script(kind: str, physics) -> tuple[list[Waypoint], list[Waypoint]]:
         ]
         right = [
             Waypoint(60, peg + [PEG_DX, 0, 0.07], rpick, 1),
-            Waypoint(90, peg + [PEG_DX, 0, PEG_DZ], rpick, 1),
-            Waypoint(100, peg + [PEG_DX, 0, PEG_DZ], rpick, 0),
-            Waypoint(125, peg + [PEG_DX, 0, PEG_DZ], rpick, 0),
+            Waypoint(90, peg + [PEG_DX, 0, dz], rpick, 1),
+            Waypoint(100, peg + [PEG_DX, 0, dz], rpick, 0),
+            Waypoint(125, peg + [PEG_DX, 0, dz], rpick, 0),
             Waypoint(165, meet + [0.15, 0, 0.0], rpick, 0),
             Waypoint(195, peg_to_socket(0.03), rpick, 0),
             Waypoint(245, peg_to_socket(-0.05), rpick, 0),  # 5 cm in: the pin is 4 cm from the mouth
@@ -181,18 +193,37 @@ def _hold_offset(physics) -> np.ndarray:
 @dataclass
 class Plan:
     joints: np.ndarray  # (steps + 1, 14): the joint env's actions, step by step
-    mocap_success: bool  # reward 4 reached in the mocap env
+    planned_success: bool  # reward 4 reached in the planner's rollout (the mocap env, or the joint env itself)
     object_pose: np.ndarray
+    planner: str = "mocap"
 
 
-def plan(kind: str, seed: int, env=None, steps: int = PLAN_STEPS) -> Plan:
-    """Roll the script out in the mocap env for `seed` and return the joint trajectory to replay."""
+# Which env each task's expert is planned in (measured, docs/aloha.md): the transfer cube replays its mocap plan
+# 30/30; the insertion's mocap plan replays 5/30 (the peg arrives 1–2 cm off the socket's axis), planned in the
+# joint env it succeeds 30/30.
+PLANNER = {"transfer_cube": "mocap", "insertion": "joint"}
+
+
+def plan(kind: str, seed: int, env=None, steps: int = PLAN_STEPS, planner: str | None = None, log=None) -> Plan:
+    """The expert's joint trajectory for `seed` (`joints[t + 1]` is the action at step t), planned in
+    `PLANNER[kind]`'s env (or `planner`'s); `env`, if given, must be that kind of env."""
+    planner = planner or PLANNER[kind]
+    if planner == "mocap":
+        return plan_mocap(kind, seed, env, steps, log)
+    if planner == "joint":
+        return plan_joint(kind, seed, env, steps, log)
+    raise ValueError(planner)
+
+
+def plan_mocap(kind: str, seed: int, env=None, steps: int = PLAN_STEPS, log=None) -> Plan:
+    """Roll the script out in the mocap env for `seed` and return the joint trajectory to replay (ACT's
+    recipe: the measured joint positions, gripper entries overwritten by the commanded opening)."""
     env = env if env is not None else sim.make_control_env(kind, "mocap")
     pose = sim.sample_object_pose(kind, seed)
     env.task.object_pose = pose
     ts = env.reset()
     physics = env.physics
-    left, right = (Arm(w) for w in _script(kind, physics))
+    left, right = (Arm(w) for w in _script(kind, physics, "mocap"))
     cmd = {}
     for i, side in enumerate(("left", "right")):
         cmd[side] = (_tips(physics, side), physics.data.mocap_quat[i].copy(), 0.0)
@@ -211,6 +242,8 @@ def plan(kind: str, seed: int, env=None, steps: int = PLAN_STEPS) -> Plan:
             action.append(np.concatenate([wrist, q, [g]]))
         ts = env.step(np.concatenate(action))
         success |= ts.reward == sim.MAX_REWARD
+        if log is not None:
+            log(t, physics, ts.reward)
         joints.append(ts.observation["qpos"].copy())
         bias.append(_hold_offset(physics))
         grips.append((cmd["left"][2], cmd["right"][2]))
@@ -218,4 +251,87 @@ def plan(kind: str, seed: int, env=None, steps: int = PLAN_STEPS) -> Plan:
     if GRAVITY_FEEDFORWARD:
         joints += np.asarray(bias)
     joints[:, 6], joints[:, 13] = np.asarray(grips).T  # the commanded openings, as ACT records them
-    return Plan(joints=joints, mocap_success=bool(success), object_pose=pose)
+    return Plan(joints=joints, planned_success=bool(success), object_pose=pose, planner="mocap")
+
+
+# --- the joint-env planner (closed loop in the env that is replayed) ---------------------------------------------
+# Why: a trajectory planned in the mocap env and replayed in the joint env puts the peg 1–2 cm above the socket's
+# axis (the joint servos, wrist kp 50/20/10, sag under gravity where the stiff weld did not), more than the
+# socket's 8 mm clearance: the peg strikes the socket's rim and is knocked out of the hand (docs/aloha.md).
+# Planning in a copy of the joint env itself makes the recorded actions the ones that succeeded: MuJoCo is
+# deterministic, so replaying them from the same seed reproduces the episode exactly.
+
+ARM_DOFS = {"left": np.arange(0, 6), "right": np.arange(8, 14)}
+ACTION_ARM = {"left": np.arange(0, 6), "right": np.arange(7, 13)}
+KI = 0.3  # per-step integral gain on the joint error (target − measured): removes the servos' sag
+I_MAX = 0.3  # rad, anti-windup
+
+
+class IK:
+    """Damped least-squares inverse kinematics of one arm's gripper link, on a scratch copy of the model."""
+
+    def __init__(self, model):
+        self.m, self.d = model, mujoco.MjData(model)
+        self.body = {s: model.body(f"vx300s_{s}/gripper_link").id for s in ARM_DOFS}
+        self.jacp, self.jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+
+    def solve(self, side, qpos, pos, R, iters=30, damping=1e-3):
+        m, d, dofs, b = self.m, self.d, ARM_DOFS[side], self.body[side]
+        d.qpos[:] = qpos
+        lo, hi = m.jnt_range[dofs, 0], m.jnt_range[dofs, 1]
+        for _ in range(iters):
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            Rc = d.xmat[b].reshape(3, 3)
+            err = np.concatenate([pos - d.xpos[b], 0.5 * sum(np.cross(Rc[:, i], R[:, i]) for i in range(3))])
+            if np.linalg.norm(err[:3]) < 1e-5 and np.linalg.norm(err[3:]) < 1e-4:
+                break
+            mujoco.mj_jacBody(m, d, self.jacp, self.jacr, b)
+            J = np.vstack([self.jacp[:, dofs], self.jacr[:, dofs]])
+            dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), err)
+            d.qpos[dofs] = np.clip(d.qpos[dofs] + dq, lo, hi)
+        return d.qpos[dofs].copy()
+
+
+def plan_joint(kind: str, seed: int, env=None, steps: int = PLAN_STEPS, log=None) -> Plan:
+    """Roll the script out in a joint env (the env the plan is replayed in), each step solving IK for the
+    waypoint's gripper pose and servoing out the tracking error; return the actions it sent."""
+    env = env if env is not None else sim.make_control_env(kind, "joint")
+    pose = sim.sample_object_pose(kind, seed)
+    env.task.object_pose = pose
+    ts = env.reset()
+    physics = env.physics
+    ik = IK(physics.model.ptr)
+    left, right = (Arm(w) for w in _script(kind, physics, "joint"))
+    cmd = {side: (_tips(physics, side), _quat(physics.named.data.xmat[f"vx300s_{side}/gripper_link"].reshape(3, 3)),
+                  0.0) for side in ARM_DOFS}
+    q_ik = physics.data.qpos.copy()
+    integral = np.zeros(14)
+    joints = [ts.observation["qpos"].copy()]
+    success = False
+    for t in range(steps):
+        action = np.zeros(14)
+        for side, arm in (("left", left), ("right", right)):
+            tip, q, g = arm.command(t, physics, cmd[side])
+            cmd[side] = (tip, q, g)
+            R = np.zeros(9)
+            mujoco.mju_quat2Mat(R, q)
+            R = R.reshape(3, 3)
+            q_ik[ARM_DOFS[side]] = ik.solve(side, q_ik, tip - R[:, 0] * TIP, R)
+            a = ACTION_ARM[side]
+            err = q_ik[ARM_DOFS[side]] - physics.data.qpos[ARM_DOFS[side]]
+            integral[a] = np.clip(integral[a] + KI * err, -I_MAX, I_MAX)
+            action[a] = q_ik[ARM_DOFS[side]] + integral[a]
+            action[a[-1] + 1] = g
+        action = action.astype(np.float32).astype(np.float64)  # as replayed (float32 actions): bit-identical
+        try:
+            ts = env.step(action)
+        except PhysicsError:  # a diverged simulation: the plan fails (the replay would diverge too)
+            break
+        success |= ts.reward == sim.MAX_REWARD
+        joints.append(action)
+        if log is not None:
+            log(t, physics, ts.reward)
+        if ts.reward == sim.MAX_REWARD:
+            break
+    return Plan(joints=np.asarray(joints), planned_success=bool(success), object_pose=pose, planner="joint")
