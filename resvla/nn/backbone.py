@@ -26,6 +26,11 @@ class Condition:
     mask: torch.Tensor  # (B, N) bool, True where a token is valid
     anchor_tokens: torch.Tensor | None = None  # (B, M, width): what the intent anchor reads
     anchor_mask: torch.Tensor | None = None
+    # How many VLM layers `tokens` (and `anchor_tokens`) concatenate, each as an equal run of tokens
+    # along dim 1 (Qwen-VL's LayerTokens); 1 for a backbone with one token set. The single-stack head
+    # (nn/single_stack.py) gives each of its blocks one layer when a stage has as many blocks as layers.
+    layers: int = 1
+    anchor_layers: int = 1
 
     def for_anchor(self) -> tuple[torch.Tensor, torch.Tensor]:
         if self.anchor_tokens is None:
@@ -34,6 +39,10 @@ class Condition:
         if mask is None:
             mask = torch.ones(self.anchor_tokens.shape[:2], dtype=torch.bool, device=self.anchor_tokens.device)
         return self.anchor_tokens, mask
+
+    def anchor_layer_count(self) -> int:
+        """The `layers` of what `for_anchor` returns."""
+        return self.layers if self.anchor_tokens is None else self.anchor_layers
 
 
 class Backbone(nn.Module):

@@ -54,13 +54,18 @@ class FlowExpert(nn.Module):
         self._grid_cache: dict = {}  # (nfe, dtype, device) → (weights key, modulations): sampling only
 
     # ---- the pieces --------------------------------------------------------------------------
+    def flow_blocks(self):
+        """The blocks a velocity evaluation runs: all of them here; the single stack's flow stage
+        (nn/single_stack.py) runs only those after its split."""
+        return self.blocks
+
     def modulation(self, t: torch.Tensor, dtype=torch.float32) -> list[tuple[torch.Tensor, ...]]:
         """Per block, the adaLN modulation of times t (n,): six (n, 1, w) tensors."""
         c = self.time_mlp(sinusoidal_embedding(t, self.width).to(dtype))
-        return [block.modulate(c) for block in self.blocks]
+        return [block.modulate(c) for block in self.flow_blocks()]
 
     def _time_weights_key(self) -> tuple:
-        params = [*self.time_mlp.parameters(), *(p for b in self.blocks for p in b.modulation.parameters())]
+        params = [*self.time_mlp.parameters(), *(p for b in self.flow_blocks() for p in b.modulation.parameters())]
         return tuple((p.data_ptr(), p._version) for p in params)
 
     def grid_modulation(self, nfe: int, dtype, device) -> dict[float, list[tuple[torch.Tensor, ...]]]:
@@ -86,7 +91,7 @@ class FlowExpert(nn.Module):
         """Everything fixed within a chunk: condition keys/values per block, the key mask, the state
         token; with `nfe`, also the adaLN modulation of each Euler grid time."""
         context = self.context_proj(context)
-        kv = [block.cross_attn.kv(context) for block in self.blocks]
+        kv = [block.cross_attn.kv(context) for block in self.flow_blocks()]
         bias = key_bias(context_mask, context.dtype)
         prefix = self.state_proj(state)[:, None] if self.state_proj is not None else None
         ctx = ExpertContext(kv, bias, prefix)
@@ -112,7 +117,7 @@ class FlowExpert(nn.Module):
         mods = self._grid_lookup(t, ctx)
         if mods is None:
             mods = self.modulation(t, tokens.dtype)
-        for block, kv, mod in zip(self.blocks, ctx.kv, mods):
+        for block, kv, mod in zip(self.flow_blocks(), ctx.kv, mods):
             tokens = block.run(tokens, kv, ctx.bias, mod)
         if ctx.prefix is not None:
             tokens = tokens[:, 1:]

@@ -278,6 +278,7 @@ class QwenBackbone(Backbone):
         mask = inputs["attention_mask"].bool()
         tokens, token_mask = self.expert_tokens(hidden, mask)
         if self.anchor_tokens is None:
-            return Condition(tokens, token_mask)
+            return Condition(tokens, token_mask, layers=len(self.expert_layers))
         anchor, anchor_mask = self.anchor_tokens(hidden, mask)
-        return Condition(tokens, token_mask, anchor, anchor_mask)
+        return Condition(tokens, token_mask, anchor, anchor_mask, layers=len(self.expert_layers),
+                         anchor_layers=len(self.anchor_layers))

@@ -95,6 +95,12 @@ class PolicyConfig:
     anchor_depth: int = 2
     anchor_queries: int = 8  # learnable intent queries (the release uses 32)
     dropout: float = 0.0  # the paper calls p = 0.1 its standard rate (Fig. 5a)
+    # Variants with an intent anchor: `separate` modules (nn/anchor.py with `anchor_depth` blocks, then
+    # nn/expert.py with `expert_depth`), or the release's `single_stack` (nn/single_stack.py): one stack
+    # of `expert_depth` blocks whose first int(expert_depth · anchor_fraction) run the intent queries
+    # (the anchor stage; `anchor_depth` is then unused) and the rest the action tokens (the flow stage).
+    architecture: Literal["separate", "single_stack"] = "separate"
+    anchor_fraction: float = 0.85  # single_stack: the anchor stage's share of the blocks (release: 0.85 LIBERO, 0.5 OXE)
 
     # Flow matching (pi0 and resvla). Convention: t=0 source, t=1 data.
     time_sampler: Literal["uniform", "beta"] = "uniform"  # beta: t = 1 − Beta(1.5, 1)
@@ -176,6 +182,7 @@ def validate(cfg: PolicyConfig) -> None:
             bad(f"inference_sigma must be ≥ 0 (or null: source_sigma), got {cfg.inference_sigma}")
         if not 0 < cfg.energy_fraction <= 1:
             bad(f"energy_fraction must be in (0, 1], got {cfg.energy_fraction}")
+    _validate_architecture(cfg, bad)
     if cfg.variant == "mip" and cfg.source_sigma < 0:
         bad(f"source_sigma (mip's training noise) must be ≥ 0, got {cfg.source_sigma}")
     for key, mode in cfg.normalization.items():
@@ -184,6 +191,35 @@ def validate(cfg: PolicyConfig) -> None:
     for key in cfg.image_keys:
         if not key.startswith("observation.images."):
             bad(f"image key {key!r} must start with 'observation.images.'")
+
+
+def _validate_architecture(cfg: PolicyConfig, bad) -> None:
+    """`architecture` and `anchor_fraction`: checked, and refused where they mean nothing."""
+    default = PolicyConfig.__dataclass_fields__["anchor_fraction"].default
+    if cfg.architecture not in ("separate", "single_stack"):
+        bad(f"architecture must be separate or single_stack, got {cfg.architecture!r}")
+    fraction = cfg.anchor_fraction
+    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0 < fraction < 1:
+        bad(f"anchor_fraction must be a number in (0, 1), got {fraction!r}")
+    if not VARIANTS[cfg.variant].anchor:
+        if cfg.architecture != "separate" or fraction != default:
+            bad(f"architecture and anchor_fraction apply to variants with an intent anchor "
+                f"({', '.join(v for v, row in VARIANTS.items() if row.anchor)}); {cfg.variant} has none")
+        return
+    if cfg.architecture == "separate":
+        if fraction != default:
+            bad(f"anchor_fraction={fraction} applies to architecture=single_stack only (separate: anchor_depth)")
+        return
+    k = int(cfg.expert_depth * fraction)
+    if not 1 <= k < cfg.expert_depth:
+        bad(f"single_stack: anchor_fraction={fraction} of expert_depth={cfg.expert_depth} blocks gives {k} anchor "
+            f"block(s) and {cfg.expert_depth - k} flow block(s); both stages need at least one")
+    if cfg.backbone.name == "qwen-vl":
+        for key, blocks in (("anchor_layers", k), ("expert_layers", cfg.expert_depth - k)):
+            n = len(getattr(cfg.backbone.qwen, key))
+            if n not in (0, 1, blocks):
+                bad(f"single_stack: backbone.qwen.{key} lists {n} layers for a stage of {blocks} block(s): "
+                    f"list 1 (every block reads it) or {blocks} (block j reads the j-th)")
 
 
 # Values that differ from the dataclass defaults, per (variant, preset).

@@ -25,3 +25,15 @@ def test_a_pi0_expert_is_grown_to_resvlas_parameters_within_two_percent():
     assert (matched.variant, matched.time_sampler, matched.nfe) == ("pi0", "beta", 10)  # nothing else moves
     with pytest.raises(UserError, match="within"):
         match_parameters(pi0, 100 * target, max_extra_depth=1)
+
+
+def test_a_single_stack_arm_is_counted_and_matched():
+    """architecture=single_stack: one stack of expert_depth blocks, the anchor stage its first share."""
+    stack = make_config("resvla", "release", **{**NET, "expert_depth": 5}, architecture="single_stack",
+                        anchor_fraction=0.85)
+    target = trainable_parameters(stack)
+    assert target == sum(p.numel() for p in Policy(stack).parameters() if p.requires_grad)
+    # At this width one step of 4 (the heads) moves the count by ~5 %: no pi0 expert lands within 2 % of
+    # this target, so the match is asked for within 5 %.
+    matched = match_parameters(make_config("pi0", **NET), target, tolerance=0.05)
+    assert abs(trainable_parameters(matched) - target) <= 0.05 * target

@@ -28,6 +28,7 @@ from resvla.nn.anchor import IntentAnchor
 from resvla.nn.backbone import FEATURE_PREFIX
 from resvla.nn.build import build_backbone
 from resvla.nn.expert import FlowExpert
+from resvla.nn.single_stack import SingleStack
 from resvla.policy.batch import ACTION, ACTION_PAD, STATE, TASK, take_rows
 from resvla.policy.broker import ActionChunkBroker
 from resvla.policy.config import PolicyConfig
@@ -45,8 +46,15 @@ class Policy(nn.Module):
         modes = {k: v for k, v in cfg.normalization.items() if not (k == STATE and cfg.state_dim == 0)}
         self.normalizer = Normalizer(modes, dims, stats, clip_quantile=cfg.quantile_clip)
         self.backbone = build_backbone(cfg, with_anchor=self.variant.anchor)
-        self.expert = FlowExpert(cfg, self.backbone.width)
-        self.anchor = IntentAnchor(cfg, self.backbone.width) if self.variant.anchor else None
+        # single_stack (variants with an anchor; nn/single_stack.py): the expert is the whole stack and
+        # its first blocks are the anchor stage, so there is no separate anchor module.
+        self.single_stack = cfg.architecture == "single_stack"
+        if self.single_stack:
+            self.expert = SingleStack(cfg, self.backbone.width)
+            self.anchor = None
+        else:
+            self.expert = FlowExpert(cfg, self.backbone.width)
+            self.anchor = IntentAnchor(cfg, self.backbone.width) if self.variant.anchor else None
         self._broker = ActionChunkBroker(cfg.n_action_steps)
 
     @property
@@ -79,8 +87,23 @@ class Policy(nn.Module):
 
     def intent(self, cond, state) -> Intent:
         """The regressed low-pass intent anchor (variants with an anchor only)."""
+        if self.single_stack:  # the anchor stage; its state-token output is kept for the flow stage
+            *intent, memory = self.expert.anchor_stage(cond, state)
+            self._stack_memory = (weakref.ref(cond), state, memory)
+            return Intent(*intent)
         tokens, mask = cond.for_anchor()
         return Intent(*self.anchor(tokens, mask, state))
+
+    def stack_memory(self, cond, state):
+        """single_stack: the anchor stage's state-token output for (cond, state), which the flow stage's
+        cross-attention reads (from the last `intent` of the same cond and state, else computed)."""
+        if state is None:
+            return None
+        held = getattr(self, "_stack_memory", None)
+        if held is None or held[0]() is not cond or held[1] is not state:
+            self.intent(cond, state)
+            held = self._stack_memory
+        return held[2]
 
     def velocity(self, x: torch.Tensor, t: torch.Tensor, cond, state) -> torch.Tensor:
         """The expert's output at (x, t): the flow's velocity (or, for regression, the chunk).
@@ -89,6 +112,8 @@ class Policy(nn.Module):
         values in every block, the state token, and after `sample` primed it the adaLN modulation
         of the Euler grid — is computed on the first call and reused by the next ones."""
         if torch.is_grad_enabled():
+            if self.single_stack:
+                return self.expert(x, t, cond, self.stack_memory(cond, state))
             return self.expert(x, t, cond.tokens, cond.mask, state)
         return self.expert.step(x, t, self.expert_context(cond, state))
 
@@ -97,7 +122,10 @@ class Policy(nn.Module):
         held = getattr(self, "_expert_context", None)
         if held is not None and held[0]() is cond and held[1] is state and (nfe is None or held[2].grid):
             return held[2]
-        ctx = self.expert.prepare(cond.tokens, cond.mask, state, nfe=nfe)
+        if self.single_stack:
+            ctx = self.expert.prepare(cond, self.stack_memory(cond, state), nfe=nfe)
+        else:
+            ctx = self.expert.prepare(cond.tokens, cond.mask, state, nfe=nfe)
         self._expert_context = (weakref.ref(cond), state, ctx)
         return ctx
 
@@ -203,8 +231,8 @@ class Policy(nn.Module):
 
 def _repeat(k: int, x1, pad, cond, state):
     """Each row k times over (`tensor.repeat`, as the release): chunk, padding, condition and state."""
-    def rows(x):
-        return None if x is None else x.repeat(k, *([1] * (x.ndim - 1)))
+    def rows(x):  # tensors only: Condition's layer counts stay
+        return x.repeat(k, *([1] * (x.ndim - 1))) if isinstance(x, torch.Tensor) else x
 
     cond = dataclasses.replace(cond, **{f.name: rows(getattr(cond, f.name)) for f in dataclasses.fields(cond)})
     return rows(x1), rows(pad), cond, rows(state)
