@@ -50,3 +50,21 @@ def test_thread_policy_one_thread_unless_told(monkeypatch):
         assert cli.main(["--threads", "2"]) == 0 and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_leftover_arguments_are_refused_by_the_command_they_follow(capsys):
+    # a command without KEY=VALUE overrides: argparse's own message, from that command's parser
+    with pytest.raises(SystemExit) as e:
+        cli.main(["eval", "--policy", "x", "seed=0"])
+    assert e.value.code == 2 and "resvla eval: error: unrecognized arguments: seed=0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["--bogus"])
+    assert "unrecognized arguments: --bogus" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["train", "quickstart", "experiment", "bench"])
+def test_every_override_taking_command_names_the_train_keys(name, capsys):
+    with pytest.raises(SystemExit):
+        cli.main([name, "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "KEY=VALUE" in out and "--list-keys" in out and "policy." in out

@@ -1,13 +1,15 @@
 """`resvla bench`: latency and throughput of every variant, side by side, in one run.
 
     resvla bench                       # state + instruction policies, 1 thread
-    resvla bench --image-size 96 --json runs/bench.json hidden=64
+    resvla bench --image-size 96 --json runs/bench.json policy.hidden=64
 
 It measures, on the same machine and settings:
-  * latency per action chunk (`policy.sample`) for resvla paper/release, pi0 and
-    regression at each NFE, at batch 1 and batch 32: median over repeats after warm-up;
+  * latency per action chunk (`policy.sample`) for resvla paper/release, the release's single-stack
+    architecture (`--single-stack`, see ARMS), pi0 and regression at each NFE, at batch 1 and batch 32:
+    median over repeats after warm-up;
   * a real training step (`resvla.train.train` on a `ChunkDataset`): step time,
-    samples/s and the share of the step spent waiting for data.
+    samples/s, the share of the step spent waiting for data, and the loss on that one fixed batch
+    at the first step and over the last 10.
 The data is a small synthetic LeRobot dataset built with the real writer (or --dataset).
 This is a benchmark, not a test: the numbers depend on the machine and its load.
 """
@@ -37,12 +39,24 @@ from resvla.policy.policy import Policy
 from resvla.train import config as tc
 from resvla.train.trainer import policy_features
 
-ARMS = (("resvla", "paper"), ("resvla", "release"), ("pi0", "default"), ("regression", "default"))
+# (variant, preset[, anchor fraction]). With a third item the arm is the release's single stack
+# (policy.architecture=single_stack, nn/single_stack.py) with that anchor_fraction, its stack as deep as
+# the other arms' anchor and expert together (expert_depth + anchor_depth blocks): the same blocks, one stack.
+ARMS = (("resvla", "paper"), ("resvla", "release"), ("resvla", "release", 0.85), ("pi0", "default"),
+        ("regression", "default"))
 CAMERA = "observation.images.corner2"
 
 
-def arm_name(variant: str, preset: str) -> str:
-    return variant if preset == "default" else f"{variant}-{preset}"
+def arm_name(variant: str, preset: str, fraction: float | None = None) -> str:
+    name = variant if preset == "default" else f"{variant}-{preset}"
+    return name if fraction is None else f"{name}-single{fraction:g}"
+
+
+def with_single_stack(arms, fractions) -> tuple:
+    """`arms` with their single-stack arms replaced by one (resvla, release, f) per fraction, after resvla-release."""
+    base = [a for a in arms if len(a) == 2]
+    at = next((i + 1 for i, a in enumerate(base) if a == ("resvla", "release")), len(base))
+    return (*base[:at], *(("resvla", "release", f) for f in fractions), *base[at:])
 
 
 # ---- a small dataset written with the real LeRobot writer -------------------------------------
@@ -77,16 +91,29 @@ def build_dataset(root: str | Path, episodes: int = 12, length: int = 80, state_
 # ---- measurements -----------------------------------------------------------------------------
 
 
+BENCH_RESERVED = {"policy.variant": "the arms choose the variant", "policy.preset": "the arms choose the preset"}
+
+
+def policy_overrides(items) -> list[str]:
+    """The policy overrides of every arm in `resvla train`'s names (policy.hidden=64), checked through the
+    config loader; the old short names (hidden=64) are read as policy.* with a deprecation note."""
+    return tc.dotted_overrides(list(items), "bench", policy_only=True, reserved=BENCH_RESERVED)
+
+
 def _train_config(variant: str, preset: str, dataset: Path, out: Path, overrides: list[str], **fields):
-    return tc.build_config(None, [*(f"policy.{o}" for o in overrides), *fields.pop("extra", [])],
+    return tc.build_config(None, [*policy_overrides(overrides), *fields.pop("extra", [])],
                            variant=variant, preset=preset, dataset=str(dataset), out=str(out), **fields)
 
 
-def make_policy(variant: str, preset: str, dataset, overrides: list[str]):
-    """The policy `resvla train` would build for this dataset (features and stats from it), untrained."""
+def make_policy(variant: str, preset: str, dataset, overrides: list[str], fraction: float | None = None):
+    """The policy `resvla train` would build for this dataset (features and stats from it), untrained;
+    with `fraction`, the single stack of the same blocks (see ARMS)."""
 
     cfg = _train_config(variant, preset, Path(dataset.root), Path("unused"), overrides)
     policy_cfg = dataclasses.replace(cfg.policy, **policy_features(cfg, dataset))
+    if fraction is not None:
+        policy_cfg = dataclasses.replace(policy_cfg, architecture="single_stack", anchor_fraction=fraction,
+                                         expert_depth=policy_cfg.expert_depth + policy_cfg.anchor_depth)
     return Policy(policy_cfg, dataset.stats).eval()
 
 
@@ -164,11 +191,14 @@ def interleaved(fns: dict, repeats: int, warmup: int, between=None) -> dict[str,
 
 
 def _train_step(policy, optimizer, batch: dict):
+    """One training step on `batch`; `step.losses` collects every step's loss."""
     def step():
         loss, _ = policy.loss(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        step.losses.append(loss.item())
+    step.losses = []
     return step
 
 
@@ -200,7 +230,7 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
         if built:
             dataset_root = build_dataset(work / "dataset", image_size=image_size)
         dataset = ChunkDataset(dataset_root, 16)
-        overrides = list(overrides)
+        overrides = policy_overrides(overrides)
         result: dict = {
             "threads": torch.get_num_threads(), "torch": torch.__version__, "python": platform.python_version(),
             "machine": platform.machine(), "cpu_count": os.cpu_count(),
@@ -211,8 +241,8 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
             "policy_overrides": overrides, "repeats": repeats, "warmup": warmup,
             "latency": [], "train": [], "interleaved": True,
         }
-        names = [arm_name(v, p) for v, p in arms]
-        policies = {arm_name(v, p): make_policy(v, p, dataset, overrides) for v, p in arms}
+        names = [arm_name(*arm) for arm in arms]
+        policies = {arm_name(*arm): make_policy(*arm[:2], dataset, overrides, *arm[2:]) for arm in arms}
         result["params"] = {n: sum(p.numel() for p in pol.parameters()) for n, pol in policies.items()}
         result["trainable_params"] = {n: sum(p.numel() for p in pol.parameters() if p.requires_grad)
                                       for n, pol in policies.items()}
@@ -265,7 +295,11 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
                 "data_share": data_med / (data_med + step_s), "num_workers": num_workers, "steps_timed": steps,
                 "flops": flops[n], "gflops_per_s": flops[n] / step_s / 1e9,
                 "peak_fraction": flops[n] / step_s / 1e9 / peak,
-                "params": result["params"][n], "trainable_params": result["trainable_params"][n]})
+                "params": result["params"][n], "trainable_params": result["trainable_params"][n],
+                # the same fixed batch every step: the first step's loss, the mean of the last `train_window`
+                "steps_total": len(fns[n].losses), "loss_first": fns[n].losses[0],
+                "loss_last": statistics.fmean(fns[n].losses[-train_window:]),
+                "architecture": policies[n].config.architecture})
         _ratios(result["train"], "step_ms", (), names[-2] if len(names) > 1 else names[0])
         result["load_avg_1min_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
         bar.update(1)
@@ -302,13 +336,14 @@ def markdown(result: dict) -> str:
                                              for b in batches)], rows, "lr" + "r" * len(batches))
     train = markdown_table(
         ["policy", "trainable params", "batch", "step (ms)", "ratio", "GFLOP/step", "GFLOP/s", "of peak",
-         "samples/s", "data-loading share"],
+         "samples/s", "data-loading share", "loss: step 1 → last 10 (fixed batch)"],
         [[r["policy"], f"{r['trainable_params']:,}", r["batch_size"], number(r["step_ms"], ".1f"),
           f"×{r['step_ms_ratio']:.2f}" if r.get("step_ms_ratio") is not None else "–",
           number(r.get("flops", 0) / 1e9, ".3f"), number(r.get("gflops_per_s"), ".1f"),
           f"{100 * r['peak_fraction']:.0f} %" if r.get("peak_fraction") is not None else "–",
-          number(r["samples_per_s"], ".0f"), f"{100 * r['data_share']:.1f} %"]
-         for r in result["train"]], "lrrrrrrrrr")
+          number(r["samples_per_s"], ".0f"), f"{100 * r['data_share']:.1f} %",
+          f"{number(r.get('loss_first'), '.3f')} → {number(r.get('loss_last'), '.3f')} ({r.get('steps_total', '?')} steps)"]
+         for r in result["train"]], "lrrrrrrrrrr")
     return "\n".join(head) + "\n**Latency per action chunk** (`policy.sample`)\n\n" + lat + \
         "\n**Training step** (forward, backward, fused AdamW on one collated batch; arms interleaved)\n\n" + train
 
@@ -326,6 +361,19 @@ def _ints(text: str) -> list[int]:
     return values
 
 
+def _fractions(text: str) -> list[float]:
+    """Comma list of single-stack anchor fractions in (0, 1); 'none' or '' for no single-stack arm."""
+    if text.strip().lower() in ("", "none"):
+        return []
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected a comma list of fractions, got {text!r}") from e
+    if not all(0 < v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"anchor fractions must be in (0, 1), got {text!r}")
+    return values
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON here")
     parser.add_argument("--markdown", default=None, metavar="FILE", help="also write the tables as markdown here")
@@ -336,6 +384,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads, fixed for the whole run (default: 1)")
     parser.add_argument("--nfe", type=_ints, default=[1, 2, 4, 10], help="NFE values (default: 1,2,4,10)")
     parser.add_argument("--batch", type=_ints, default=[1, 32], help="inference batch sizes (default: 1,32)")
+    parser.add_argument("--single-stack", type=_fractions, default=[0.85], metavar="FRACTIONS",
+                        help="anchor fractions of the single-stack arms (resvla release preset, "
+                             "policy.architecture=single_stack, as many blocks as the other arms' anchor + "
+                             "expert); 'none' for none (default: 0.85)")
     parser.add_argument("--repeats", type=int, default=20, help="timed calls per measurement (default: 20)")
     parser.add_argument("--warmup", type=int, default=10, help="untimed calls first (default: 10)")
     parser.add_argument("--train-batch", type=int, default=64, help="training batch size (default: 64)")
@@ -343,22 +395,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="timed training steps per variant, after 10 warm-up steps (default: 30)")
     parser.add_argument("--num-workers", type=int, default=0,
                         help="data-loader worker processes in the training step (default: 0)")
-    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
-                        help="policy config overrides for every variant, e.g. hidden=64 expert_depth=3")
+    tc.add_overrides_argument(parser, "policy config overrides for every variant, in resvla train's names "
+                                      "(resvla train --list-keys), e.g. policy.hidden=64 policy.expert_depth=3")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.threads < 1 or args.repeats < 1 or args.warmup < 0 or args.train_steps < 1:
         raise UserError("--threads, --repeats and --train-steps must be ≥ 1, --warmup ≥ 0")
-    for o in args.overrides:
-        if "=" not in o:
-            raise UserError(f"override {o!r} must look like key=value (a policy config field)")
+    args.overrides = policy_overrides(args.overrides)  # before any work
     window = 10
     result = run_bench(Path(args.dataset) if args.dataset else None, overrides=args.overrides, nfes=args.nfe,
                        batches=args.batch, repeats=args.repeats, warmup=args.warmup, train_batch=args.train_batch,
                        train_window=window, train_windows=max(1, -(-args.train_steps // window)),
                        num_workers=args.num_workers, threads=args.threads, image_size=args.image_size,
+                       arms=with_single_stack(ARMS, args.single_stack),
                        progress=not args.no_progress)
     text = markdown(result)
     print(text)

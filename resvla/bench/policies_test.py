@@ -1,15 +1,19 @@
 """The benchmark runs end to end on a tiny network and emits every JSON field and table row."""
 
 import json
+import math
 
+import pytest
 import torch
 
 from resvla import cli
 from resvla.bench import policies as bench
 from resvla.data.chunks import ChunkDataset
+from resvla.errors import UserError
 
 torch.set_num_threads(1)
-TINY = ["hidden=32", "heads=2", "expert_depth=1", "anchor_depth=1", "anchor_queries=2", "backbone.width=32"]
+TINY = ["policy.hidden=32", "policy.heads=2", "policy.expert_depth=1", "policy.anchor_depth=1",
+        "policy.anchor_queries=2", "policy.backbone.width=32"]
 
 
 def test_synthetic_dataset_is_a_real_lerobot_dataset(tmp_path):
@@ -30,7 +34,8 @@ def test_bench_cli_writes_json_with_every_variant_nfe_and_batch(tmp_path, capsys
     result = json.loads(out.read_text())
     assert result["threads"] == 1 and result["policy_overrides"] == TINY
     lat = result["latency"]
-    names = [bench.arm_name(v, p) for v, p in bench.ARMS]
+    names = [bench.arm_name(*arm) for arm in bench.ARMS]
+    assert "resvla-release-single0.85" in names
     for name in names:
         mine = [r for r in lat if r["policy"] == name]
         want = {(None, 1), (None, 4)} if name == "regression" else {(n, b) for n in (1, 3) for b in (1, 4)}
@@ -43,9 +48,21 @@ def test_bench_cli_writes_json_with_every_variant_nfe_and_batch(tmp_path, capsys
         assert r["batch_size"] == 8 and r["step_ms"] > 0 and 0 <= r["data_share"] < 1
         assert abs(r["samples_per_s"] - 8000 / r["step_ms"]) < 1e-6 and r["params"] == result["params"][r["policy"]]
         assert 0 < r["trainable_params"] <= r["params"]
+        assert r["steps_total"] >= 6 and all(math.isfinite(r[k]) for k in ("loss_first", "loss_last"))
+        assert r["architecture"] == ("single_stack" if "single" in r["policy"] else "separate")
     text = capsys.readouterr().out
     assert "Latency per action chunk" in text and "Training step" in text
     assert all(f"| {name} |" in text for name in names)
+
+
+def test_overrides_are_train_names_and_the_old_short_ones_are_deprecated(capsys):
+    assert bench.policy_overrides(TINY) == TINY
+    assert bench.policy_overrides(["hidden=32", "heads=2"]) == ["policy.hidden=32", "policy.heads=2"]
+    assert "hidden= is deprecated, write policy.hidden=" in capsys.readouterr().err
+    for bad, match in [(["batch_size=8"], "policy.\\* overrides only"), (["policy.variant=pi0"], "arms"),
+                       (["policy.hiden=3"], "hiden")]:
+        with pytest.raises(UserError, match=match):
+            bench.policy_overrides(bad)
 
 
 def test_more_integration_steps_take_longer(tmp_path):

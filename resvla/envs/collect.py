@@ -306,13 +306,25 @@ def _existing_dataset(out: Path, params: dict) -> bool:
     return True
 
 
-def features(simulator: Simulator, settings: EnvSettings, tasks=()) -> dict:
-    """The dataset's features for envs producing `settings` (one state layout for all `tasks`)."""
-    layouts = {tuple(simulator.state_names(settings, task=t)) for t in (tasks or [None])}
+def state_layout(simulator: Simulator, settings: EnvSettings, tasks=()) -> list[str]:
+    """The state names every one of `tasks` gives (one layout: one dataset). Asked of the simulator
+    before anything is collected (LIBERO builds each task's env once for its privileged state), so a
+    suite whose tasks differ is refused in one line at the start, not after the whole collection."""
+    layouts: dict[tuple, list] = {}
+    for t in tasks or [None]:
+        layouts.setdefault(tuple(simulator.state_names(settings, task=t)), []).append(t)
     if len(layouts) > 1:
-        raise UserError(f"these tasks' {settings.state} states differ (their objects differ): collect them into "
-                        "separate datasets, or use --state proprio")
-    names = list(layouts.pop())
+        groups = "; ".join(f"{len(names)}-d: {', '.join(map(str, ts[:3]))}{', …' if len(ts) > 3 else ''}"
+                           for names, ts in layouts.items())
+        raise UserError(f"these tasks' {settings.state} states differ (their objects differ: {groups}): collect "
+                        "them into separate datasets, or use --state proprio")
+    return list(next(iter(layouts)))
+
+
+def features(simulator: Simulator, settings: EnvSettings, tasks=(), state_names=None) -> dict:
+    """The dataset's features for envs producing `settings` (one state layout for all `tasks`;
+    `state_names`: that layout, when already known)."""
+    names = list(state_names) if state_names is not None else state_layout(simulator, settings, tasks)
     feats = {}
     for key in map(simulator.image_key, settings.cameras):
         s = settings.image_size
@@ -405,7 +417,7 @@ def summarize_collection(settings: CollectSettings, plan: CollectPlan) -> Collec
     return CollectOutcome(chosen, failures, short)
 
 
-def _assemble(settings: CollectSettings, plan: CollectPlan, outcome: CollectOutcome) -> None:
+def _assemble(settings: CollectSettings, plan: CollectPlan, outcome: CollectOutcome, state_names=None) -> None:
     # Imported here, in the parent only: pandas and pyarrow cost 0.75 s (python -X importtime), which
     # every spawned worker would pay on importing this module, and workers never write the dataset.
     from resvla.data.format import DatasetWriter
@@ -417,7 +429,7 @@ def _assemble(settings: CollectSettings, plan: CollectPlan, outcome: CollectOutc
     extra = {"failed_attempts": outcome.failures, "shortfall": outcome.short}
     info = {"resvla": {**settings.record(), **extra, "episode_seeds": seeds}}
     writer = DatasetWriter(plan.out, fps=simulator.fps, robot_type=simulator.robot_type,
-                           features=features(simulator, settings.env, settings.tasks), video=settings.video, extra_info=info)
+                           features=features(simulator, settings.env, settings.tasks, state_names), video=settings.video, extra_info=info)
     try:
         for task, ks in outcome.chosen.items():
             for k, seed in zip(ks, seeds[task]):
@@ -462,10 +474,14 @@ def collect(
         seed=seed, style=style, paraphrase=paraphrase, max_attempts=max_attempts,
         max_episode_steps=max_episode_steps,
     )
-    plan = plan_collection(settings, out)
-    if plan is None:
+    if _existing_dataset(out, settings.record()):
         if progress:
             print(f"{out} already holds this collection ({len(settings.tasks)} tasks); nothing to do")
+        return out
+    # One state layout for every task, checked before the first attempt (and before staging).
+    names = state_layout(simulator_for(suite), settings.env, settings.tasks)
+    plan = plan_collection(settings, out)
+    if plan is None:  # written meanwhile by another collect into the same --out
         return out
     # A full disk or a forbidden path (in a worker or here): one line; the staged attempts stay, so the
     # same command resumes once there is room.
@@ -477,7 +493,7 @@ def collect(
     if not any(outcome.chosen.values()):
         raise UserError(f"no successful demonstration in {settings.max_attempts} attempts per task; nothing to write")
     with disk_errors(f"writing the dataset {out}", kept=f"nothing was written at {out}; {kept}"):
-        _assemble(settings, plan, outcome)
+        _assemble(settings, plan, outcome, names)
     shutil.rmtree(plan.staging, ignore_errors=True)
     if progress:
         _report(out, outcome, settings.max_attempts)

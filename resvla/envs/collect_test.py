@@ -184,3 +184,49 @@ def test_a_full_disk_is_one_line_and_keeps_the_staged_attempts(tmp_path, monkeyp
     err = capsys.readouterr().err
     assert "No space left on device" in err and "are kept" in err and "Traceback" not in err
     assert (tmp_path / "ds.staging" / "params.json").is_file() and not out.exists()
+
+
+def test_tasks_with_different_state_layouts_are_refused_before_any_attempt(tmp_path, monkeypatch, capsys):
+    """Meta-World's tasks share one layout, so its simulator is given one that differs per task (as LIBERO's
+    privileged state does when the objects differ): collect must refuse before staging or running anything."""
+    from resvla.cli import main as cli_main
+    from resvla.envs import collect as collect_mod
+
+    real = collect_mod.simulator_for(TASKS)
+
+    class PerTaskLayout:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        def state_names(self, settings, task=None):
+            names = real.state_names(settings, task)
+            return names + ["extra"] if task == "reach-v3" else names
+
+    asked = []
+    monkeypatch.setattr(collect_mod, "simulator_for", lambda name: PerTaskLayout())
+    monkeypatch.setattr(collect_mod, "run_attempt", lambda *a: asked.append(a))
+    monkeypatch.setattr(collect_mod, "run_collection", lambda *a: asked.append(a))
+    with pytest.raises(UserError, match=r"states differ \(their objects differ: 5-d: reach-v3; 4-d: mw-lang"):
+        collect(TASKS, N, tmp_path / "ds", workers=1, **ARGS)
+    assert asked == [] and not (tmp_path / "ds.staging").exists() and not (tmp_path / "ds").exists()
+    assert cli_main(cli(tmp_path / "ds")[3:]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("resvla collect: error: these tasks' proprio states differ") and "\n" not in err
+    # one layout: the same names are what the dataset records (no second round of asking the simulator)
+    from resvla.envs.collect import features, state_layout
+    names = state_layout(real, collect_mod.collection_settings(TASKS, 1).env, ("reach-v3",))
+    assert features(real, collect_mod.collection_settings(TASKS, 1).env, state_names=names)[
+        "observation.state"]["names"] == names
+
+
+@pytest.mark.slow
+def test_libero_suites_whose_objects_differ_are_refused_before_collecting(tmp_path, monkeypatch):
+    """The real case: libero_spatial/0 and libero_object/0 hold other objects (43-d vs 57-d privileged state)."""
+    pytest.importorskip("libero.libero")
+    from resvla.envs import collect as collect_mod
+
+    monkeypatch.setattr(collect_mod, "run_collection", lambda *a: pytest.fail("collected before checking"))
+    with pytest.raises(UserError, match="privileged states differ .*43-d: libero_spatial/pick_up.*; 57-d: libero_object/pick_up"):
+        collect("libero_spatial/0,libero_object/0", 1, tmp_path / "ds", camera=None, state="privileged",
+                workers=1, progress=False)
+    assert not (tmp_path / "ds.staging").exists()

@@ -634,9 +634,59 @@ def write_report(results: dict, out: Path, title: str, question: str, report_nam
     return report
 
 
+# Keys a study sets from its own options: an override naming one is refused with what to use instead.
+STUDY_KEYS = {
+    "dataset": "the study collects its own data (--out)", "out": "the runs go under --out",
+    "steps": "use --steps", "batch_size": "use --batch-size", "seed": "the study's seeds (--seeds N)",
+    "eval.suite": "use --suite", "policy.variant": "the arms choose the variant",
+    "policy.preset": "the arms choose the preset",
+}
+
+
+def _flat(prefix: str, values: dict) -> list[str]:
+    """{"hidden": 64, "backbone": {"width": 64}} → ["policy.hidden=64", "policy.backbone.width=64"]."""
+    out = []
+    for k, v in values.items():
+        out += _flat(f"{prefix}{k}.", v) if isinstance(v, dict) else [f"{prefix}{k}={json.dumps(v)}"]
+    return out
+
+
+def study_overrides(items, command: str, policy: dict | None = None) -> tuple[dict, tuple[str, ...]]:
+    """A study command's KEY=VALUE overrides, in `resvla train`'s names (policy.hidden=64, optim.lr_heads=3e-4,
+    ...), checked through the real config loader on top of the study's network `policy`: the policy.* ones
+    as a nested dict for `Study.policy` (merged into the study's own), the others for `Study.train_overrides`.
+    The old short policy names (hidden=64) are still read, with a deprecation note."""
+    base = _flat("policy.", CPU_POLICY if policy is None else policy)
+    items = tc.dotted_overrides(list(items), command, base=base, reserved=STUDY_KEYS)
+    nested: dict = {}
+    train: list[str] = []
+    for item in items:
+        key, text = item.split("=", 1)
+        if not key.startswith("policy."):
+            train.append(item)
+            continue
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        node = nested
+        *parents, leaf = key.removeprefix("policy.").split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return nested, tuple(train)
+
+
+def merged(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def build_study(preset: str, seeds: int, steps: int | None = None, episodes_per_task: int | None = None,
                 batch_size: int | None = None, final_episodes: int | None = None,
-                eval_every: int | None = None, suite: str | None = None) -> Study:
+                eval_every: int | None = None, suite: str | None = None, overrides=()) -> Study:
     if preset not in PRESETS:
         raise UserError(f"unknown experiment preset {preset!r}; choose {', '.join(PRESETS)}")
     values = dict(PRESETS[preset])
@@ -659,6 +709,10 @@ def build_study(preset: str, seeds: int, steps: int | None = None, episodes_per_
     if seeds < 1:
         raise UserError(f"--seeds must be ≥ 1, got {seeds}")
     values["arms"] = tuple(values["arms"])
+    if overrides:
+        policy, train = study_overrides(overrides, "experiment", values.get("policy", CPU_POLICY))
+        values["policy"] = merged(values.get("policy", CPU_POLICY), policy)
+        values["train_overrides"] = (*values.get("train_overrides", ()), *train)
     return Study(name=preset, seeds=tuple(range(seeds)), **values)
 
 
@@ -686,13 +740,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2,
                         help="processes shared by the training runs and the evaluations (default: 2, one per core)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    tc.add_overrides_argument(parser, "`resvla train` config overrides for every arm, in its names (resvla train "
+                                      "--list-keys), e.g. policy.hidden=128 optim.weight_decay=0; policy.* "
+                                      "ones change the study's network "
+                                      f"(default: {' '.join(_flat('policy.', CPU_POLICY))})")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise UserError("--workers must be ≥ 1")
     study = build_study(args.preset, args.seeds, args.steps, args.episodes_per_task, args.batch_size,
-                        args.eval_episodes, args.eval_every, args.suite)
+                        args.eval_episodes, args.eval_every, args.suite, getattr(args, "overrides", ()))
     out = Path(args.out or Path("runs") / "experiments" / args.preset)
     load_or_save_study(study, out)
     results = run_study(study, out, workers=args.workers, progress=not args.no_progress)

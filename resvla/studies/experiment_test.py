@@ -91,6 +91,24 @@ def test_presets_and_bad_names():
         ex.build_study("h3", seeds=1)
 
 
+def test_experiment_takes_train_overrides_in_train_names(tmp_path, monkeypatch, capsys):
+    study = ex.build_study("h2-learning", 1, overrides=["policy.hidden=96", "policy.backbone.width=32",
+                                                         "optim.weight_decay=0.0"])
+    assert study.policy == {**ex.CPU_POLICY, "hidden": 96, "backbone": {"width": 32}}
+    assert study.train_overrides == ("optim.weight_decay=0.0",)
+    cfg = ex.train_config(study, "pi0", 0, tmp_path / "none", tmp_path / "run")
+    assert (cfg.policy.hidden, cfg.policy.backbone.width, cfg.optim.weight_decay) == (96, 32, 0.0)
+    assert ex.build_study("h2-learning", 1, overrides=["hidden=96"]).policy["hidden"] == 96  # deprecated, read
+    assert "write policy.hidden=" in capsys.readouterr().err
+    for bad, match in [(["seed=3"], "--seeds"), (["policy.preset=release"], "arms"), (["optim.lr=1"], "optim.lr")]:
+        with pytest.raises(UserError, match=match):
+            ex.build_study("h2-learning", 1, overrides=bad)
+    seen = {}
+    monkeypatch.setattr(ex, "run", lambda args: seen.setdefault("o", (args.preset, args.overrides)) and 0)
+    assert cli.main(["experiment", "h2-learning", "policy.hidden=96", "--seeds", "1", "optim.eps=1e-6"]) == 0
+    assert seen["o"] == ("h2-learning", ["policy.hidden=96", "optim.eps=1e-6"])
+
+
 @pytest.mark.slow
 def test_language_study_with_camera_and_frozen_backbone(tmp_path):
     """h1-lang's path: mw-lang scenes, a camera through the frozen backbone (cached features)."""

@@ -32,9 +32,9 @@ from resvla.common.jsonl import read_jsonl
 from resvla.common.tables import markdown_table
 from resvla.config import apply_overrides, to_dict
 from resvla.errors import UserError
-from resvla.policy.config import make_config
 from resvla.studies import experiment as ex
 from resvla.studies.report import results_table
+from resvla.train import config as tc
 from resvla.train.trainer import TRAIN_LOG
 
 ARMS = ("resvla-paper", "pi0")
@@ -84,40 +84,24 @@ def fit_steps(step_s: dict[str, float], minutes: float, workers: int, n_runs: in
     return max(MIN_STEPS, min(MAX_STEPS, steps))
 
 
-def parse_overrides(items: list[str]) -> dict:
-    """`hidden=128 backbone.width=128` → a nested dict of policy config values (JSON-parsed)."""
-
-    out: dict = {}
-    for item in items:
-        if "=" not in item:
-            raise UserError(f"override {item!r} must look like key=value (a policy config field)")
-        key, text = item.split("=", 1)
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        node = out
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-    make_config("resvla", "paper", **_merged(ex.CPU_POLICY, out))  # unknown keys fail here, before any work
-    return out
+def parse_overrides(items: list[str]) -> tuple[dict, tuple[str, ...]]:
+    """`policy.hidden=128 policy.backbone.width=128 optim.weight_decay=0` (`resvla train`'s names) → the
+    nested policy values both policies share, and the other training overrides; checked before any work.
+    The old short names (hidden=128) are still read as policy.hidden=128, with a deprecation note."""
+    return ex.study_overrides(items, "quickstart")
 
 
 def _merged(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for k, v in extra.items():
-        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
+    return ex.merged(base, extra)
 
 
 def make_study(steps: int, args, eval_points: int = 4) -> ex.Study:
+    policy, train = parse_overrides(args.overrides)
     return ex.Study(name="quickstart", suite=args.suite, arms=ARMS, nfes=dict(NFES), seeds=(0,), steps=steps,
                     eval_every=max(1, steps // eval_points), demos_per_task=args.episodes_per_task,
                     batch_size=args.batch_size, eval_episodes=DEFAULTS["eval_episodes"],
                     final_episodes=args.eval_episodes,
-                    policy=_merged(ex.CPU_POLICY, parse_overrides(args.overrides)))
+                    policy=_merged(ex.CPU_POLICY, policy), train_overrides=train)
 
 
 def checks(rows: list[dict], curves: dict[str, list[dict]]) -> list[dict]:
@@ -183,9 +167,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="Meta-World suite or task list to learn (default: mt10; e.g. reach-v3 for a "
                              "quick look)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
-                        help="network settings shared by both policies, e.g. hidden=128 expert_depth=4 "
-                             f"(default: {' '.join(f'{k}={json.dumps(v)}' for k, v in ex.CPU_POLICY.items())})")
+    tc.add_overrides_argument(
+        parser, "`resvla train` config overrides shared by both policies, in its names (resvla train --list-keys), "
+                "e.g. policy.hidden=128 policy.expert_depth=4 optim.weight_decay=0 (network default: "
+                f"{' '.join(ex._flat('policy.', ex.CPU_POLICY))})")
 
 
 def _plan(args, out: Path, progress: bool) -> ex.Study:

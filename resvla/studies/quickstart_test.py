@@ -13,7 +13,8 @@ from resvla.eval.metrics import wilson_interval
 from resvla.studies import quickstart
 
 torch.set_num_threads(1)
-TINY = ["hidden=32", "heads=2", "expert_depth=1", "anchor_depth=1", "anchor_queries=2", "backbone.width=32"]
+TINY = ["policy.hidden=32", "policy.heads=2", "policy.expert_depth=1", "policy.anchor_depth=1",
+        "policy.anchor_queries=2", "policy.backbone.width=32"]
 
 
 def test_fit_steps_fills_the_budget_less_its_fixed_part():
@@ -78,10 +79,33 @@ def test_checks_measure_each_goal():
     assert "| ResVLA NFE 1 keeps" in quickstart.checks_markdown(list(got.values()))
 
 
-def test_network_overrides_are_nested_and_checked():
-    assert quickstart.parse_overrides(["hidden=96", "backbone.width=96"]) == {"hidden": 96, "backbone": {"width": 96}}
-    with pytest.raises(UserError):
-        quickstart.parse_overrides(["hiden=96"])
+def test_overrides_take_train_names_nested_and_checked(capsys):
+    policy, train = quickstart.parse_overrides(["policy.hidden=96", "policy.backbone.width=96", "optim.eps=1e-6"])
+    assert policy == {"hidden": 96, "backbone": {"width": 96}} and train == ("optim.eps=1e-6",)
+    # the old short names still work, with a deprecation note naming the new key
+    assert quickstart.parse_overrides(["hidden=96", "backbone.width=96"]) == ({"hidden": 96, "backbone": {"width": 96}},
+                                                                             ())
+    assert "write policy.hidden=" in capsys.readouterr().err
+    for bad, match in [(["policy.hiden=96"], "hiden"), (["hiden=96"], "hiden"), (["steps=5"], "--steps"),
+                       (["policy.variant=pi0"], "arms"), (["policy.heads=5"], "divisible"), (["--x"], "KEY=VALUE")]:
+        with pytest.raises(UserError, match=match):
+            quickstart.parse_overrides(bad)
+
+
+def test_the_study_gets_the_overrides_and_train_applies_them(tmp_path):
+    args = _args(tmp_path, overrides=["policy.hidden=48", "policy.heads=4", "optim.weight_decay=0.0"])
+    study = quickstart.make_study(100, args)
+    assert study.policy["hidden"] == 48 and study.policy["backbone"] == {"width": 64}
+    assert study.train_overrides == ("optim.weight_decay=0.0",)
+    cfg = quickstart.ex.train_config(study, "pi0", 0, tmp_path / "none", tmp_path / "run")
+    assert (cfg.policy.hidden, cfg.policy.variant, cfg.optim.weight_decay) == (48, "pi0", 0.0)
+
+
+def test_quickstart_overrides_anywhere_among_the_options(tmp_path, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(quickstart, "run", lambda args: seen.setdefault("o", args.overrides) and 0)
+    assert cli.main(["quickstart", "policy.hidden=32", "--steps", "5", "policy.heads=2", "--no-progress"]) == 0
+    assert seen["o"] == ["policy.hidden=32", "policy.heads=2"]
 
 
 def test_calibration_times_the_real_training_loop(tmp_path):

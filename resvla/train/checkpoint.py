@@ -2,6 +2,8 @@
 
     RUN_DIR/checkpoints/000500/config.json          the policy (`Policy.save_pretrained`):
     RUN_DIR/checkpoints/000500/model.safetensors    EMA weights when EMA is on, stats inside
+    RUN_DIR/checkpoints/000500/stats.json           the normalization stats those weights hold, as JSON
+                                                    in LeRobot's stats.json shape (`norm_stats`)
     RUN_DIR/checkpoints/000500/training/...         what a resume needs besides the policy; under
                                                     FSDP / DeepSpeed training/engine/ holds the sharded
                                                     weights and optimizer state (accelerate save_state)
@@ -52,6 +54,7 @@ from resvla.policy.lookup import CONFIG_FILE as POLICY_CONFIG_FILE
 from resvla.policy.lookup import WEIGHTS_FILE as POLICY_WEIGHTS_FILE
 
 TMP_PREFIX = ".tmp-"
+STATS_FILE = "stats.json"  # beside the policy files of every checkpoint
 ENGINE = "engine"  # training/engine/: a sharded engine's own state (accelerate save_state)
 
 
@@ -158,6 +161,30 @@ def save_policy_files(directory: Path, policy_config: dict, state_dict: dict[str
     directory.mkdir(parents=True, exist_ok=True)
     (directory / POLICY_CONFIG_FILE).write_text(json.dumps(policy_config, indent=2))
     write_safetensors(directory / POLICY_WEIGHTS_FILE, state_dict, metadata={"format": "pt", "resvla": "policy"})
+
+
+def norm_stats(normalization: dict[str, str], state_dict: dict[str, torch.Tensor]) -> dict[str, dict[str, list]]:
+    """The statistics a policy normalizes with, read from its Normalizer buffers in `state_dict`, in
+    LeRobot's stats.json shape: feature → {"mean", "std"} (mode mean_std) or {"q01", "q99"} (quantile),
+    each a list of floats. Identity features, and features the policy lacks (no state), are left out;
+    the mode of each is the policy config's `normalization`, and which pair is present says it too."""
+    from resvla.policy.normalize import _buffer_name
+
+    out = {}
+    for feature, mode in normalization.items():
+        lo = state_dict.get(f"normalizer.{_buffer_name(feature, 'lo')}")
+        hi = state_dict.get(f"normalizer.{_buffer_name(feature, 'hi')}")
+        if mode == "identity" or lo is None or hi is None:
+            continue
+        names = ("mean", "std") if mode == "mean_std" else ("q01", "q99")
+        out[feature] = {names[0]: lo.detach().cpu().float().tolist(), names[1]: hi.detach().cpu().float().tolist()}
+    return out
+
+
+def write_norm_stats(directory: Path, normalization: dict[str, str], state_dict: dict[str, torch.Tensor]) -> None:
+    """DIRECTORY/stats.json (`norm_stats`): for LeRobot's tools and anyone who wants the numbers without
+    loading the weights; the policy itself reads its stats from model.safetensors."""
+    write_json(Path(directory) / STATS_FILE, norm_stats(normalization, state_dict))
 
 
 # ---- optimizer and RNG state as safetensors + JSON -----------------------------------------

@@ -183,3 +183,11 @@ def test_a_staged_checkpoint_is_invisible_until_committed(tmp_path):
     assert not final.exists() and ckpt.staging_path(final) == tmp
     ckpt.commit_staging(tmp, final)
     assert (final / "f").read_text() == "x" and not tmp.exists()
+
+
+def test_norm_stats_are_lerobot_shaped_and_skip_identity_and_absent_features():
+    sd = {"normalizer.action__lo": torch.tensor([0.5, -1.0]), "normalizer.action__hi": torch.tensor([2.0, 3.0]),
+          "normalizer.observation_state__lo": torch.tensor([1.0]), "normalizer.observation_state__hi": torch.tensor([4.0])}
+    got = ckpt.norm_stats({"action": "quantile", "observation.state": "mean_std", "x": "mean_std"}, sd)
+    assert got == {"action": {"q01": [0.5, -1.0], "q99": [2.0, 3.0]}, "observation.state": {"mean": [1.0], "std": [4.0]}}
+    assert ckpt.norm_stats({"action": "identity"}, sd) == {}

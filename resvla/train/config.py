@@ -11,7 +11,13 @@ preset name — is written to RUN_DIR/train_config.json and into every checkpoin
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import json
+import re
+import sys
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -140,16 +146,21 @@ def build_config(
     variant: str | None = None,
     preset: str | None = None,
     base: TrainConfig | None = None,
+    recipe: list[str] = (),
     **fields,
 ) -> TrainConfig:
     """Resolve a `TrainConfig` (see the module docstring for the order).
 
     `fields` are top-level values from command-line flags (dataset=, out=, steps=);
-    None values are skipped. With `base` (a resumed run's config) the preset step is
-    skipped: flags and overrides apply to `base`."""
+    None values are skipped. `recipe`: a named recipe's overrides (resvla/train/recipes.py),
+    applied after the config file and before the flags, so flags and `overrides` win over
+    it. With `base` (a resumed run's config) the preset step is skipped: flags and
+    overrides apply to `base`."""
     if base is not None:
-        if config_file is not None or variant or preset:
-            raise ConfigError("a resumed run keeps its config: --config, --variant and --preset cannot be given")
+        if config_file is not None or variant or preset or recipe:
+            raise ConfigError("a resumed run keeps its config: --config, --variant, --preset and --recipe cannot "
+                              "be given")
+        check_override_names(overrides)
         data = to_dict(base)
         data.update({k: v for k, v in fields.items() if v is not None})
         return apply_overrides(from_dict(TrainConfig, data), list(overrides))
@@ -157,6 +168,7 @@ def build_config(
     if config_file is not None:
         data = read_json(config_file)
     policy_section = dict(data.pop("policy", None) or {})
+    check_override_names(overrides)
     over_variant, overrides = _pop_policy_choice(list(overrides), "variant")
     over_preset, overrides = _pop_policy_choice(overrides, "preset")
     variant = variant or over_variant or policy_section.pop("variant", None) or "resvla"
@@ -167,8 +179,14 @@ def build_config(
         policy = make_config(variant, preset, **policy_section)
     except TypeError as e:
         raise ConfigError(f"policy section: {e}") from e
-    data.update({k: v for k, v in fields.items() if v is not None})
-    cfg = from_dict(TrainConfig, {**data, "policy": to_dict(policy)})
+    flags = {k: v for k, v in fields.items() if v is not None}
+    if recipe:
+        check_override_names(recipe)
+        cfg = apply_overrides(from_dict(TrainConfig, {**data, "policy": to_dict(policy)}), list(recipe))
+        cfg = from_dict(TrainConfig, {**to_dict(cfg), **flags})
+    else:
+        data.update(flags)
+        cfg = from_dict(TrainConfig, {**data, "policy": to_dict(policy)})
     return apply_overrides(cfg, list(overrides))
 
 
@@ -184,3 +202,179 @@ def load(path: str | Path) -> TrainConfig:
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path} is not valid JSON: {e}") from e
     return from_dict(TrainConfig, data)
+
+
+# ---- KEY=VALUE overrides on every command line -------------------------------------------------
+
+_OVERRIDE = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*=", re.ASCII)
+TRAIN_KEYS = tuple(f.name for f in dataclasses.fields(TrainConfig))
+POLICY_KEYS = tuple(f.name for f in dataclasses.fields(PolicyConfig))
+
+
+def is_override(text: str) -> bool:
+    """KEY=VALUE with KEY a dotted name (policy.hidden=64); an option (--steps) or a bare word is not."""
+    return bool(_OVERRIDE.match(text))
+
+
+def add_overrides_argument(parser, help: str, dest: str = "overrides") -> None:
+    """The KEY=VALUE positional of a command. `resvla` (cli.py) also takes the overrides that follow an
+    option flag (argparse alone reads only the first group of a `nargs="*"` positional) and refuses
+    any other leftover argument in one line."""
+    parser.add_argument(dest, nargs="*", metavar="KEY=VALUE", help=help)
+    parser.set_defaults(_overrides=dest)
+
+
+def check_override_syntax(items, command: str = "train") -> None:
+    for item in items:
+        if not is_override(item):
+            raise ConfigError(f"{item!r} is neither an option of resvla {command} nor a KEY=VALUE override "
+                              "(KEY is a dotted config name; resvla train --list-keys lists them)")
+
+
+def check_override_names(items) -> None:
+    """A short policy name where `resvla train` needs the dotted one (hidden= for policy.hidden=) is named
+    as such; other unknown keys are left to `apply_overrides`, whose message lists the valid ones."""
+    for item in items:
+        key = str(item).split("=", 1)[0]
+        head = key.split(".")[0]
+        if "=" in str(item) and head not in TRAIN_KEYS and head in POLICY_KEYS:
+            raise ConfigError(f"unknown config key {key!r}: the policy's settings are policy.{key}= "
+                              "(resvla train --list-keys lists every key)")
+
+
+def dotted_overrides(items, command: str, *, base=(), policy_only: bool = False, reserved: dict | None = None
+                     ) -> list[str]:
+    """The KEY=VALUE overrides another command (quickstart, experiment, bench) takes, in `resvla train`'s
+    dotted names, checked through the real config loader (on top of `base`, that command's own overrides).
+    The old short policy names (hidden=64) are still read as policy.hidden=64, with a deprecation note.
+    `reserved`: keys the command sets itself → what to use instead; `policy_only`: only policy.* keys."""
+    check_override_syntax(items, command)
+    out = []
+    for item in items:
+        key = item.split("=", 1)[0]
+        head = key.split(".")[0]
+        if head not in TRAIN_KEYS and head in POLICY_KEYS:
+            print(f"resvla {command}: note: {key}= is deprecated, write policy.{key}= (the name resvla train uses)",
+                  file=sys.stderr)
+            key, item = f"policy.{key}", f"policy.{item}"
+        if reserved and key in reserved:
+            raise ConfigError(f"resvla {command} sets {key} itself: {reserved[key]}")
+        if policy_only and head != "policy" and not key.startswith("policy."):
+            raise ConfigError(f"resvla {command} takes policy.* overrides only, got {key}=")
+        out.append(item)
+    build_config(None, [*base, *out])
+    return out
+
+
+# ---- every key, its type, default and meaning (resvla train --list-keys) -----------------------
+
+# Meanings of the fields that carry no comment in their dataclass (the rest come from the comments in
+# resvla/train/config.py and resvla/policy/config.py, read from the source so the listing cannot drift;
+# config_test checks that every key has one).
+MEANINGS = {
+    "optim.betas": "AdamW (β1, β2)",
+    "optim.eps": "AdamW ε",
+    "ema.enabled": "keep an EMA of the weights; checkpoints export it and evaluation uses it",
+    "eval.episodes_per_task": "episodes per task at each evaluation",
+    "log.wandb_project": "wandb project name",
+    "policy.action_dim": "action size (set from the dataset)",
+    "policy.backbone.name": "the backbone: tiny (trained from scratch), frozen (pretrained encoders) or qwen-vl",
+    "policy.backbone.tiny.max_text_tokens": "instruction words kept",
+    "policy.backbone.qwen.lora_rank": "LoRA rank (tune=lora)",
+    "policy.backbone.qwen.lora_alpha": "LoRA alpha (tune=lora)",
+    "policy.backbone.qwen.dtype": "dtype the VLM's weights load in (auto: the checkpoint's)",
+    "policy.backbone.qwen.gradient_checkpointing": "recompute the VLM's activations in the backward pass",
+    "policy.backbone.qwen.max_pixels": "upper image-area bound of Qwen's resize (0: the model's own)",
+    "policy.backbone.qwen.tune": "frozen VLM, LoRA adapters, or every weight trained",
+    "policy.heads": "attention heads of the anchor and the expert (must divide hidden)",
+    "policy.expert_depth": "transformer blocks of the flow expert",
+    "policy.anchor_depth": "transformer blocks of the intent anchor",
+    "policy.cutoff": "how the anchor's DCT cutoff k is chosen: fixed (cutoff_k), energy (from the data), learned",
+    "steps": "optimizer steps",
+    "seed": "weights, data order, augmentation, flow noise",
+}
+
+
+def _type_name(tp) -> str:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Literal:
+        return "|".join(str(a) for a in args)
+    if origin in (typing.Union, types.UnionType):
+        named = " | ".join(_type_name(a) for a in args if a is not type(None))
+        return named + (" | null" if type(None) in args else "")
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"list[{_type_name(args[0])}]"
+        return "[" + ", ".join(_type_name(a) for a in args) + "]"
+    if origin in (dict, list):
+        return f"{origin.__name__}[{', '.join(_type_name(a) for a in args)}]"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _field_comments(cls) -> dict[str, str]:
+    """field name → its comment in the class source: the trailing one, else the comment block right above
+    it (not a one-line section heading such as `# Features.` after a blank line)."""
+    out: dict[str, str] = {}
+    above: list[str] = []
+    heading = False
+    field_line = re.compile(r"^    ([A-Za-z_]\w*)\s*:")
+    for line in inspect.getsource(cls).splitlines()[1:]:
+        text = line.strip()
+        if not text:
+            above, heading = [], True
+            continue
+        if text.startswith("#"):
+            if not above:
+                heading = heading and len(text[1:].split()) <= 6 and text.endswith(".")
+            else:
+                heading = False
+            above.append(text.lstrip("#").strip())
+            continue
+        m = field_line.match(line)
+        if m and "#" in line and not line.lstrip().startswith(("def ", "return")):
+            code, _, comment = line.partition("  # ")
+            out[m.group(1)] = comment.strip() if comment else ""
+        if m and not out.get(m.group(1)) and above and not (heading and len(above) == 1):
+            out[m.group(1)] = " ".join(above)
+        above, heading = [], False
+    return out
+
+
+@dataclass(frozen=True)
+class KeyInfo:
+    key: str
+    type: str
+    default: str
+    meaning: str
+
+
+def config_keys(cfg: TrainConfig | None = None) -> list[KeyInfo]:
+    """Every leaf key of the training config (policy.* included) with its type, its value in `cfg` (the
+    defaults without one) and a one-line meaning."""
+    cfg = cfg if cfg is not None else build_config(None, [])
+    out: list[KeyInfo] = []
+
+    def walk(obj, prefix: str) -> None:
+        cls = type(obj)
+        hints = typing.get_type_hints(cls)
+        comments = _field_comments(cls)
+        fields = dataclasses.fields(cls)
+        # leaves first, then the sections (optim, eval, ...), each in declaration order
+        for f in sorted(fields, key=lambda f: dataclasses.is_dataclass(getattr(obj, f.name))):
+            key, value = prefix + f.name, getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                walk(value, key + ".")
+                continue
+            meaning = MEANINGS.get(key) or comments.get(f.name, "")
+            out.append(KeyInfo(key, _type_name(hints[f.name]), json.dumps(to_dict(value)), meaning))
+
+    walk(cfg, "")
+    return out
+
+
+def format_keys(keys: list[KeyInfo]) -> str:
+    rows = [("KEY", "TYPE", "DEFAULT", "MEANING"), *((k.key, k.type, k.default, k.meaning) for k in keys)]
+    widths = [max(len(r[i]) for r in rows) for i in range(2)]
+    widths.append(min(24, max(len(r[2]) for r in rows)))
+    return "\n".join(f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}".rstrip()
+                     for r in rows) + "\n"

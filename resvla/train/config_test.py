@@ -62,3 +62,37 @@ def test_config_mistakes_are_config_errors(tmp_path):
     ]:
         with pytest.raises(ConfigError, match=match):
             make()
+
+
+def test_every_key_has_a_type_a_default_and_a_meaning():
+    keys = {k.key: k for k in tc.config_keys()}
+    assert all(k.type and k.default and k.meaning for k in keys.values())
+    assert keys["steps"].type == "int" and keys["steps"].default == "10000"
+    assert keys["optim.betas"].type == "[float, float]" and keys["optim.betas"].default == "[0.9, 0.95]"
+    assert keys["eval.nfe"].type == "int | null"
+    # the meaning is the field's own comment in the dataclass source
+    assert keys["policy.hidden"].meaning == "width of the anchor and the expert"
+    assert keys["image_keys"].meaning.startswith("Cameras the policy sees")
+    assert "Features" not in keys["policy.action_dim"].meaning  # a section heading is nobody's meaning
+    text = tc.format_keys(list(keys.values()))
+    assert all(line.split()[0] in keys for line in text.splitlines()[1:])
+
+
+def test_override_syntax_and_the_short_policy_names():
+    assert tc.is_override("policy.backbone.width=3") and tc.is_override("x=") and tc.is_override("a=b=c")
+    assert not any(map(tc.is_override, ["--steps=3", "steps", "=3", "policy..hidden=3", "1a=2"]))
+    with pytest.raises(ConfigError, match="the policy's settings are policy.nfe="):
+        tc.build_config(None, ["nfe=2"])
+    # image_keys is a training key too (the cameras): not taken for a policy key
+    assert tc.build_config(None, ["image_keys=[]"]).image_keys == ()
+
+
+def test_dotted_overrides_read_old_names_with_a_note(capsys):
+    got = tc.dotted_overrides(["hidden=64", "policy.heads=2", "seed=1"], "bench")
+    assert got == ["policy.hidden=64", "policy.heads=2", "seed=1"]
+    assert capsys.readouterr().err.strip() == ("resvla bench: note: hidden= is deprecated, write policy.hidden= "
+                                               "(the name resvla train uses)")
+    with pytest.raises(ConfigError, match="use --steps"):
+        tc.dotted_overrides(["steps=3"], "x", reserved={"steps": "use --steps"})
+    with pytest.raises(ConfigError, match="divisible"):  # checked on top of the command's own base
+        tc.dotted_overrides(["policy.heads=3"], "x", base=["policy.hidden=64"])

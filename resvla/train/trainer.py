@@ -792,6 +792,7 @@ class Trainer:
         ckpt.prune(self.run_dir, 0)  # leftovers of a killed save
         with ckpt.atomic_directory(final) as tmp:
             self.export_policy.save_pretrained(tmp)
+            ckpt.write_norm_stats(tmp, self.export_policy.config.normalization, self.export_policy.state_dict())
             train_dir = tmp / ckpt.TRAINING
             train_dir.mkdir()
             if self.ema is not None:
@@ -831,6 +832,7 @@ class Trainer:
         if acc.is_main_process:
             with disk_errors(f"saving checkpoint {final}", kept=lambda: _kept(self.run_dir)):
                 ckpt.save_policy_files(tmp, to_dict(self.cfg.policy), weights)
+                ckpt.write_norm_stats(tmp, self.cfg.policy.normalization, weights)
                 groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items() if k != "params"}
                           for g in self.optimizer.param_groups]
                 self._write_state(tmp / ckpt.TRAINING, rngs, {"param_groups": _jsonable(groups), "in": ckpt.ENGINE})
@@ -1013,11 +1015,16 @@ def train(cfg: tc.TrainConfig, resume: bool = False, progress: bool = True) -> d
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from resvla.train import recipes
+
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = (
-        "overrides: KEY=VALUE pairs for any config field, values parsed as JSON, e.g.\n"
+        "overrides: KEY=VALUE pairs for any config field, anywhere among the options, values parsed as JSON, e.g.\n"
         "  optim.lr_heads=3e-4 batch_size=128 ema.enabled=true policy.hidden=256\n"
         "  policy.backbone.name=frozen eval.suite=mt10 eval.every=1000 image_keys=[]\n"
+        "every key with its type, default and meaning: resvla train --list-keys\n"
+        "recipes (--recipe NAME: applied before the flags and overrides, which win over it):\n"
+        f"{recipes.describe()}\n"
         "multi-process: accelerate launch --config_file configs/accelerate/ddp_cpu.yaml -m resvla.cli train ...\n"
         "see docs/training.md")
     parser.add_argument("--dataset", default=None, help="LeRobotDataset v3 root directory")
@@ -1025,6 +1032,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="policy variant (default: resvla)")
     parser.add_argument("--preset", default=None,
                         help="policy preset: resvla: paper | release; pi0, regression: default")
+    parser.add_argument("--recipe", default=None, metavar="NAME",
+                        help=f"a named set of overrides: {', '.join(recipes.RECIPES)} (see below)")
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: 10000)")
     parser.add_argument("--batch-size", type=int, default=None,
                         help="global batch size, split over processes (default: 64)")
@@ -1035,13 +1044,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"],
                         help="where to train (default: auto, CUDA when there is a GPU)")
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    parser.add_argument("--list-keys", action="store_true",
+                        help="list every config key with its type, its value (the defaults, or what the other "
+                             "options given resolve to) and its meaning, and exit")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
+    tc.add_overrides_argument(parser, "config overrides (anywhere on the line; see --list-keys)")
 
 
 def run(args: argparse.Namespace) -> int:
+    from resvla.train.recipes import recipe_overrides
+
+    tc.check_override_syntax(args.overrides)
     fields = dict(dataset=args.dataset, out=args.out, steps=args.steps, batch_size=args.batch_size,
                   device=getattr(args, "device", None))
+    recipe = recipe_overrides(getattr(args, "recipe", None))
     base = None
     if args.resume:
         if not args.out:
@@ -1052,7 +1068,10 @@ def run(args: argparse.Namespace) -> int:
         # The run's own config is the base; flags and overrides may change e.g. steps or eval.
         base = from_dict(tc.TrainConfig, ckpt.read_state(found)["config"])
     cfg = tc.build_config(args.config, args.overrides, variant=args.variant, preset=args.preset, base=base,
-                          **fields)
+                          recipe=recipe, **fields)
+    if getattr(args, "list_keys", False):
+        print(tc.format_keys(tc.config_keys(cfg)), end="")
+        return 0
     if args.print_config:
         print(json.dumps(to_dict(cfg), indent=2))
         return 0

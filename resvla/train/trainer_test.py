@@ -667,3 +667,90 @@ def test_compile_trains_to_the_same_losses(dataset, tmp_path):
     b.fit()
     np.testing.assert_allclose(_losses(tmp_path / "b"), _losses(tmp_path / "a"), rtol=1e-4)
     assert set(b.policy.state_dict()) == set(a.policy.state_dict())
+
+
+# ---- the command line: overrides anywhere, every key listed, norm stats beside the checkpoint -----
+
+
+def _printed_config(capsys, *argv: str) -> dict:
+    capsys.readouterr()
+    assert cli_main(["train", *argv, "--print-config"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_overrides_are_taken_anywhere_among_the_options(capsys):
+    cfg = _printed_config(capsys, "--dataset", "D", "seed=3", "--steps", "20", "policy.hidden=64", "--batch-size",
+                          "16", "optim.eps=1e-6", "policy.heads=2")
+    assert (cfg["dataset"], cfg["seed"], cfg["steps"], cfg["batch_size"]) == ("D", 3, 20, 16)
+    assert (cfg["policy"]["hidden"], cfg["policy"]["heads"], cfg["optim"]["eps"]) == (64, 2, 1e-6)
+    # command-line order decides between repeated keys, whichever group they stand in
+    assert _printed_config(capsys, "seed=1", "--steps", "5", "seed=2")["seed"] == 2
+    assert _printed_config(capsys, "--steps", "5", "seed=1", "--out", "o", "seed=2", "seed=4")["seed"] == 4
+
+
+def test_a_stray_argument_is_one_line_that_names_it(capsys):
+    for argv, word in [(["--dataset", "D", "seed=0", "--stepz", "20", "policy.hidden=64"], "--stepz"),
+                       (["--steps", "2", "seed=0", "--out", "o", "oops"], "oops")]:
+        with pytest.raises(SystemExit) as e:
+            cli_main(["train", *argv, "--print-config"])
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and lines[-1].startswith("resvla train: error:") and repr(word) in lines[-1]
+    # a bare word in the first group (argparse's own positional) is refused the same way, as a UserError
+    assert cli_main(["train", "--steps", "2", "oops", "--print-config"]) == 2
+    assert "'oops' is neither an option of resvla train nor a KEY=VALUE override" in capsys.readouterr().err
+    # a policy key without its section says which name it needs
+    assert cli_main(["train", "hidden=64", "--print-config"]) == 2
+    assert "the policy's settings are policy.hidden=" in capsys.readouterr().err
+
+
+def _leaf_keys(obj, prefix: str = "") -> list[str]:
+    import dataclasses
+    out = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        out += _leaf_keys(value, f"{prefix}{f.name}.") if dataclasses.is_dataclass(value) else [prefix + f.name]
+    return out
+
+
+def test_list_keys_shows_every_key_with_type_default_and_meaning(capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--help"])
+    assert "resvla train --list-keys" in capsys.readouterr().out
+    assert cli_main(["train", "--list-keys"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["KEY", "TYPE", "DEFAULT", "MEANING"]
+    rows = {line.split()[0]: line for line in lines[1:]}
+    keys = _leaf_keys(tc.TrainConfig())
+    assert len(keys) > 70 and set(rows) == set(keys)  # every key, nothing else
+    for info in tc.config_keys():
+        assert info.type and info.default and info.meaning, info
+    assert rows["optim.lr_heads"].split()[1:3] == ["float", "0.0003"]
+    assert rows["policy.cutoff"].split()[1] == "fixed|energy|learned"
+    assert rows["image_keys"].split()[1:5] == ["list[str]", "|", "null", "null"]
+    # the values shown are those the other options resolve to
+    assert cli_main(["train", "--variant", "pi0", "policy.hidden=64", "--list-keys"]) == 0
+    rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines()[1:]}
+    assert rows["policy.nfe"][2] == "10" and rows["policy.hidden"][2] == "64"
+
+
+def test_norm_stats_json_beside_each_checkpoint_equals_the_policy_buffers(dataset, tmp_path):
+    run = tmp_path / "run"
+    modes = '{"observation.state":"mean_std","action":"quantile"}'
+    train(config(dataset, run, f"policy.normalization={modes}", "checkpoint_every=2", "ema.enabled=true",
+                 steps=4), progress=False)
+    dirs = sorted(p for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    assert [p.name for p in dirs] == ["000002", "000004"]
+    for d in dirs:
+        stats = json.loads((d / ckpt.STATS_FILE).read_text())
+        normalizer = Policy.from_pretrained(d).normalizer
+        assert set(stats) == {"observation.state", "action"}
+        assert set(stats["observation.state"]) == {"mean", "std"} and set(stats["action"]) == {"q01", "q99"}
+        for feature, (lo, hi) in (("observation.state", ("mean", "std")), ("action", ("q01", "q99"))):
+            buf_lo, buf_hi = normalizer._lo_hi(feature)
+            assert torch.equal(torch.tensor(stats[feature][lo]), buf_lo)
+            assert torch.equal(torch.tensor(stats[feature][hi]), buf_hi)
+    # ... which are the dataset's own statistics
+    data = ChunkDataset(dataset, chunk_size=4).stats
+    np.testing.assert_allclose(stats["action"]["q01"], np.asarray(data["action"]["q01"]).reshape(-1), rtol=1e-6)
+    np.testing.assert_allclose(stats["observation.state"]["std"],
+                               np.asarray(data["observation.state"]["std"]).reshape(-1), rtol=1e-6)
