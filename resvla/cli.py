@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import sys
 
 from resvla import __version__
@@ -26,6 +27,7 @@ COMMANDS = {
     "convert": ("resvla.data.libero_hdf5", "convert other datasets into a LeRobotDataset v3 (libero-hdf5: LIBERO's official demo files)"),
     "train": ("resvla.train.trainer", "train a policy on a LeRobotDataset v3"),
     "eval": ("resvla.eval.evaluate", "closed-loop evaluation (Meta-World, LIBERO, ALOHA) with 95% Wilson intervals"),
+    "compare": ("resvla.eval.compare", "evaluations side by side: success with intervals, paired differences on shared episodes"),
     "serve": ("resvla.serve.server", "serve a checkpoint over the openpi websocket protocol"),
     "experiment": ("resvla.studies.experiment", "run a paper-hypothesis preset (several seeds, report)"),
     "robustness": ("resvla.studies.robustness", "success under LIBERO-Plus's seven perturbation axes, policies side by side"),
@@ -88,6 +90,28 @@ def set_thread_policy(threads: int | None = None) -> int:
     return threads
 
 
+def _is_override(text: str) -> bool:
+    return bool(_OVERRIDE.match(text))
+
+
+_OVERRIDE = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*=", re.ASCII)  # as resvla.train.config.is_override
+
+
+def _take_overrides(parser: argparse.ArgumentParser, args: argparse.Namespace, extra: list[str]) -> None:
+    """KEY=VALUE overrides may stand anywhere among a command's options: argparse gives its `nargs="*"`
+    positional only the first group of them (`train --dataset D seed=0 --steps 20 policy.hidden=64`
+    leaves policy.hidden=64 over), so the rest are appended here, in command-line order. Anything else
+    left over (an unknown option, a stray word) is refused in one line."""
+    dest = getattr(args, "_overrides", None)
+    bad = [a for a in extra if dest is None or not _is_override(a)]
+    if bad and dest is None:
+        parser.error(f"unrecognized arguments: {' '.join(bad)}")
+    if bad:
+        parser.error(f"unrecognized argument {bad[0]!r}: not an option of this command, nor a KEY=VALUE override")
+    if extra:
+        setattr(args, dest, [*getattr(args, dest), *extra])
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(
@@ -103,16 +127,20 @@ def main(argv: list[str] | None = None) -> int:
     # Only the chosen command's module is imported (and so configured in full).
     chosen = _command_of(argv)
     set_thread_policy(_threads_of(argv))  # before the command's module imports torch
+    parsers = {}
     for name, (_, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_.replace("%", "%%"), description=help_)  # help= is %-formatted
+        p = parsers[name] = sub.add_parser(name, help=help_.replace("%", "%%"), description=help_)  # %-formatted
         if name == chosen:
             mod = importlib.import_module(COMMANDS[name][0])
             mod.configure(p)
             p.set_defaults(_run=mod.run)
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
     if args.command is None:
+        if extra:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
         parser.print_help()
         return 0
+    _take_overrides(parsers[args.command], args, extra)
     set_thread_policy(args._threads)  # the module imported torch: make sure it took the setting
     try:
         return int(args._run(args) or 0)

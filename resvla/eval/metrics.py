@@ -60,6 +60,34 @@ def difference_interval(k1: int, n1: int, k2: int, n2: int, z: float = Z95) -> t
     return max(-1.0, lo), min(1.0, hi)
 
 
+def paired_difference_interval(first: list[bool], second: list[bool], z: float = Z95) -> tuple[float, float]:
+    """Interval for p1 − p2 when both policies ran the same episodes (same seeds, same initial
+    states): Newcombe's (1998, Stat. Med. 17:2635) method 10 for paired proportions, the two
+    Wilson intervals combined with the correlation φ of the 2×2 table of outcomes (φ with his
+    continuity correction). Shared episodes make the pair's outcomes correlated, so this is
+    narrower than `difference_interval` when the policies fail on the same episodes."""
+    if len(first) != len(second):
+        raise ValueError(f"paired outcomes need equal lengths, got {len(first)} and {len(second)}")
+    n = len(first)
+    if n == 0:
+        return -1.0, 1.0
+    a = sum(1 for x, y in zip(first, second) if x and y)
+    b = sum(1 for x, y in zip(first, second) if x and not y)
+    c = sum(1 for x, y in zip(first, second) if not x and y)
+    d = n - a - b - c
+    p1, p2 = (a + b) / n, (a + c) / n
+    l1, u1 = wilson_interval(a + b, n, z)
+    l2, u2 = wilson_interval(a + c, n, z)
+    margins = (a + b) * (c + d) * (a + c) * (b + d)
+    cross = a * d - b * c
+    corrected = cross - n / 2 if cross > n / 2 else (cross if cross < 0 else 0.0)
+    phi = corrected / math.sqrt(margins) if margins > 0 else 0.0
+    diff = p1 - p2
+    lo = diff - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
+    hi = diff + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
+    return max(-1.0, lo), min(1.0, hi)
+
+
 def format_rate(successes: int, n: int) -> str:
     """'0.85 [0.64, 0.95]' — a rate with its 95 % Wilson interval."""
     if n == 0:

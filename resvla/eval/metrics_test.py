@@ -51,3 +51,35 @@ def test_difference_interval_newcombe_example():
     # Swapping the samples mirrors the interval.
     lo2, hi2 = difference_interval(48, 80, 56, 70)
     assert (lo2, hi2) == (pytest.approx(-hi), pytest.approx(-lo))
+
+
+def test_paired_difference_interval_properties_and_coverage():
+    import numpy as np
+
+    from resvla.eval.metrics import paired_difference_interval
+
+    a = [True] * 80 + [False] * 20
+    b = [True] * 70 + [False] * 30  # fails on every episode a fails on, and 10 more
+    lo, hi = paired_difference_interval(a, b)
+    assert lo < 0.10 < hi and lo > 0  # 10 discordant pairs all one way: separated
+    # Mirrored when the policies swap; narrower than the independent-samples interval.
+    lo2, hi2 = paired_difference_interval(b, a)
+    assert (lo2, hi2) == (pytest.approx(-hi), pytest.approx(-lo))
+    ilo, ihi = difference_interval(80, 100, 70, 100)
+    assert hi - lo < ihi - ilo and ilo < 0
+    assert paired_difference_interval(a, a)[0] <= 0 <= paired_difference_interval(a, a)[1]
+    assert paired_difference_interval([], []) == (-1.0, 1.0)
+    with pytest.raises(ValueError):
+        paired_difference_interval([True], [True, False])
+    # Coverage near nominal for correlated pairs: P(both) 0.7, P(only first) 0.15, P(only second) 0.05.
+    rng = np.random.default_rng(0)
+    hits = 0
+    reps = 1000
+    for _ in range(reps):
+        u = rng.random(100)
+        x = u < 0.85
+        y = (u < 0.70) | ((u >= 0.85) & (u < 0.90))
+        lo, hi = paired_difference_interval(list(x), list(y))
+        hits += lo <= 0.10 <= hi
+    assert hits / reps > 0.92
+
