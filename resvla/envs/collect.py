@@ -1,4 +1,4 @@
-"""`resvla collect`: scripted Meta-World demonstrations → a LeRobotDataset v3.
+"""`resvla collect`: scripted demonstrations (Meta-World, LIBERO, ALOHA) → a LeRobotDataset v3.
 
 Attempt k of task t runs on the training seed `episode_seed(t, "train", k, seed)`; only
 successful episodes are kept, and each task gets the first N successful attempts (by k),

@@ -1,4 +1,4 @@
-"""`resvla eval`: closed-loop evaluation on Meta-World, with 95 % Wilson intervals.
+"""`resvla eval`: closed-loop evaluation (Meta-World, LIBERO, ALOHA), with 95 % Wilson intervals.
 
     resvla eval --policy runs/x --suite mt10 --episodes-per-task 20      # a run dir or a checkpoint dir
     resvla eval --policy expert --suite mt10        # the scripted expert: the sanity row
