@@ -10,6 +10,11 @@ configurations, perturbed or not, and the same perturbation per seed for every p
 condition is one `resvla.eval.evaluate` run in OUT/<policy>/<condition>/ (a rerun resumes it).
 OUT/robustness.md holds the table (success with 95 % Wilson intervals, drop vs unperturbed per
 axis, per task), OUT/robustness.json the numbers, OUT/robustness.png the plot.
+
+A policy that reads no camera image (a state-only checkpoint, the scripted expert) cannot be
+affected by the image-only axes (camera, light, background, sensor noise: they change nothing but
+the rendered frames): those cells are not run and read "n/a (policy reads no image)", not a fake
+0-point drop, and the mean over perturbed conditions is over the axes that were run.
 """
 
 from __future__ import annotations
@@ -24,6 +29,9 @@ from pathlib import Path
 from resvla.errors import UserError
 
 BASELINE = "none"
+# Axes that change only what the cameras see (resvla.envs.perturb: model camera, lights, materials, the frame).
+IMAGE_AXES = ("camera", "light", "background", "sensor_noise")
+NO_IMAGE = "n/a (policy reads no image)"
 RESULTS_FILE, TABLE_FILE, PLOT_FILE = "robustness.json", "robustness.md", "robustness.png"
 
 
@@ -64,6 +72,33 @@ def policy_labels(policies: Sequence[str]) -> list[str]:
     return labels
 
 
+def policy_reads_images(policy) -> bool | None:
+    """Whether the policy looks at a camera image: not the scripted expert (it reads the simulator's
+    state); a checkpoint, a server or a Policy object by its config's image keys. None when it cannot
+    be told here (the evaluation then runs and reports its own error)."""
+    if isinstance(policy, (str, Path)) and str(policy) == "expert":
+        return False
+    config = getattr(policy, "config", None)
+    if config is None and isinstance(policy, (str, Path)):
+        from resvla.eval.evaluate import resolve_policy
+
+        try:
+            resolved = resolve_policy(str(policy))
+        except UserError:
+            return None
+        config = resolved.config
+        resolved.close()
+    return None if config is None else bool(config.image_keys)
+
+
+def image_only(spec: str) -> bool:
+    """The condition perturbs nothing but the images (a policy that reads none sees no change)."""
+    from resvla.envs.perturb import parse
+
+    pairs = parse(spec)
+    return bool(pairs) and all(axis in IMAGE_AXES for axis, _ in pairs)
+
+
 def _evaluate_condition(evaluate: Callable, policy: str, suite: str, episodes: int, spec: str, out: Path,
                         instructions: str | None, kwargs: dict) -> dict:
     extra = {}
@@ -71,13 +106,7 @@ def _evaluate_condition(evaluate: Callable, policy: str, suite: str, episodes: i
         extra["perturb"] = spec
         if instructions is not None and spec.startswith("language="):
             extra["perturb_instructions"] = instructions
-    try:
-        return evaluate(policy, suite, episodes, out_dir=out, **extra, **kwargs)
-    except TypeError as e:
-        if spec and "perturb" in str(e):
-            raise UserError("resvla.eval.evaluate.evaluate takes no perturb= yet: the robustness suite needs "
-                            "that wiring (docs/robustness.md)") from None
-        raise
+    return evaluate(policy, suite, episodes, out_dir=out, **extra, **kwargs)
 
 
 def _condition_result(summary: dict, tasks: Sequence[str]) -> dict:
@@ -95,12 +124,16 @@ def _condition_result(summary: dict, tasks: Sequence[str]) -> dict:
 
 def run_study(policies: Sequence[str], suite: str, episodes_per_task: int, conds: Sequence[tuple[str, str]],
               out: Path, instructions: str | None = None, evaluate: Callable | None = None,
-              **eval_kwargs) -> dict:
-    """Evaluate every policy under every condition; returns (and writes) the results."""
+              reads_images: Callable | None = None, **eval_kwargs) -> dict:
+    """Evaluate every policy under every condition; returns (and writes) the results. Image-only
+    conditions of a policy that reads no image (`reads_images(policy)` False; default
+    `policy_reads_images`) are recorded as {"na": NO_IMAGE}, not run."""
     from resvla.envs import get_suite
 
     if evaluate is None:
         from resvla.eval.evaluate import evaluate
+    if reads_images is None:
+        reads_images = policy_reads_images
     tasks = get_suite(suite)
     labels = policy_labels(policies)
     out.mkdir(parents=True, exist_ok=True)
@@ -112,7 +145,12 @@ def run_study(policies: Sequence[str], suite: str, episodes_per_task: int, conds
     }
     for label, policy in zip(labels, policies):
         results["results"][label] = {}
+        blind = reads_images(policy) is False
         for cond, spec in conds:
+            if blind and image_only(spec):
+                print(f"robustness: {label} · {cond}: {NO_IMAGE}, not run", file=sys.stderr, flush=True)
+                results["results"][label][cond] = {"na": NO_IMAGE}
+                continue
             print(f"robustness: {label} · {cond}", file=sys.stderr, flush=True)
             summary = _evaluate_condition(evaluate, policy, suite, episodes_per_task, spec,
                                           out / _slug(label) / _slug(cond), instructions, eval_kwargs)
@@ -135,7 +173,7 @@ def add_drops(results: dict) -> dict:
         if base is None:
             continue
         for cond, r in by_cond.items():
-            if cond == BASELINE:
+            if cond == BASELINE or "na" in r:
                 continue
             a, b = r["overall"], base["overall"]
             lo, hi = difference_interval(a["successes"], a["n"], b["successes"], b["n"])
@@ -166,6 +204,9 @@ def table_markdown(results: dict) -> str:
             if r is None:
                 row += ["–", "–"]
                 continue
+            if "na" in r:
+                row += [r["na"], "–"]
+                continue
             row.append(_rate(r["overall"]))
             d = r.get("drop")
             row.append("–" if d is None else f"{100 * d['delta']:+.1f} [{100 * d['ci_low']:+.1f}, {100 * d['ci_high']:+.1f}]")
@@ -174,11 +215,19 @@ def table_markdown(results: dict) -> str:
     if perturbed:
         row = ["**mean over perturbed**"]
         for label in labels:
-            rs = [results["results"][label][c] for c in perturbed if c in results["results"][label]]
+            rs = [results["results"][label][c] for c in perturbed
+                  if c in results["results"][label] and "na" not in results["results"][label][c]]
+            if not rs:
+                row += ["–", "–"]
+                continue
             mean = sum(r["overall"]["rate"] for r in rs) / len(rs)
             drop = sum(r["drop"]["delta"] for r in rs if "drop" in r) / len(rs)
             row += [f"**{mean:.3f}**", f"{100 * drop:+.1f}"]
         lines.append("| " + " | ".join(row) + " |")
+    if any("na" in r for by_cond in results["results"].values() for r in by_cond.values()):
+        lines += ["", f"{NO_IMAGE}: {', '.join(IMAGE_AXES)} change only the rendered images, which this policy "
+                  "does not read; those conditions were not run (they would repeat the unperturbed episodes) "
+                  "and the mean is over the conditions that were."]
     for label in labels:
         lines += ["", f"## {label}: per task (success; Δ vs unperturbed in points)", "",
                   "| task | " + " | ".join(conds) + " |", "|" + "---|" * (len(conds) + 1)]
@@ -187,6 +236,9 @@ def table_markdown(results: dict) -> str:
             cells = []
             for cond in conds:
                 r = by_cond.get(cond)
+                if r is not None and "na" in r:
+                    cells.append("n/a")
+                    continue
                 if r is None or not r["per_task"][t]["n"]:
                     cells.append("–")
                     continue
@@ -213,10 +265,14 @@ def plot(results: dict, path: str | Path | None = None):
         xs, ys, err = [], [], [[], []]
         for i, cond in enumerate(conds):
             r = results["results"][label].get(cond)
+            x = i + (j - (len(labels) - 1) / 2) * width
+            if r is not None and "na" in r:  # not run: the policy reads no image
+                ax.text(x, 0.02, "n/a", ha="center", va="bottom", rotation=90, fontsize=7, color=_colour(j))
+                continue
             if r is None or not r["overall"]["n"]:
                 continue
             o = r["overall"]
-            xs.append(i + (j - (len(labels) - 1) / 2) * width)
+            xs.append(x)
             ys.append(o["rate"])
             err[0].append(o["rate"] - o["ci_low"])
             err[1].append(o["ci_high"] - o["rate"])

@@ -45,7 +45,8 @@ def test_study_runs_baseline_and_axes_on_the_same_seeds_and_writes_table_json_pl
              ("runs/pi0", ""): 0.7, ("runs/pi0", "camera=3"): 0.2, ("runs/pi0", "light=3"): 0.7}
     conds = rb.conditions("camera,light")
     results = rb.run_study(["runs/resvla", "runs/pi0"], "reach-v3,push-v3", 10, conds, tmp_path,
-                           evaluate=fake_evaluate(calls, rates), seed_offset=3, workers=1)
+                           evaluate=fake_evaluate(calls, rates), reads_images=lambda p: True, seed_offset=3,
+                           workers=1)
     assert [(c["policy"], c["perturb"]) for c in calls] == [
         ("runs/resvla", None), ("runs/resvla", "light=3"), ("runs/resvla", "camera=3"),
         ("runs/pi0", None), ("runs/pi0", "light=3"), ("runs/pi0", "camera=3")]
@@ -65,20 +66,37 @@ def test_study_runs_baseline_and_axes_on_the_same_seeds_and_writes_table_json_pl
 
 def test_instructions_go_to_the_language_condition_only(tmp_path):
     calls = []
-    rates = {("expert", ""): 1.0, ("expert", "language=2"): 1.0, ("expert", "camera=3"): 1.0}
-    rb.run_study(["expert"], "reach-v3", 2, rb.conditions("language,camera"), tmp_path,
-                 instructions="mine.json", evaluate=fake_evaluate(calls, rates))
+    rates = {("runs/x", ""): 1.0, ("runs/x", "language=2"): 1.0, ("runs/x", "camera=3"): 1.0}
+    rb.run_study(["runs/x"], "reach-v3", 2, rb.conditions("language,camera"), tmp_path,
+                 instructions="mine.json", evaluate=fake_evaluate(calls, rates), reads_images=lambda p: True)
     assert {c["perturb"]: c["instructions"] for c in calls} == {None: None, "language=2": "mine.json",
                                                                "camera=3": None}
 
 
-def test_a_missing_perturb_keyword_is_a_user_error(tmp_path):
-    def old_evaluate(policy, suite, episodes, *, out_dir, **kwargs):
-        if "perturb" in kwargs:
-            raise TypeError("evaluate() got an unexpected keyword argument 'perturb'")
-        return fake_evaluate([], {("expert", ""): 1.0})(policy, suite, episodes, out_dir=out_dir)
-    with pytest.raises(UserError, match="no perturb= yet"):
-        rb.run_study(["expert"], "reach-v3", 2, rb.conditions("camera"), tmp_path, evaluate=old_evaluate)
+def test_image_only_axes_are_na_for_a_policy_that_reads_no_image(tmp_path):
+    calls = []
+    rates = {("runs/img", s): r for s, r in (("", 0.9), ("camera=3", 0.5), ("light=3", 0.8), ("robot=3", 0.6),
+                                             ("camera=3,robot=3", 0.4))}
+    rates |= {("expert", s): r for s, r in (("", 1.0), ("robot=3", 0.9), ("camera=3,robot=3", 0.9))}
+    conds = rb.conditions("camera,light,robot") + [("camera=3,robot=3", "camera=3,robot=3")]
+    results = rb.run_study(["runs/img", "expert"], "reach-v3,push-v3", 10, conds, tmp_path,
+                           evaluate=fake_evaluate(calls, rates), reads_images=lambda p: p != "expert")
+    # The expert reads no image: camera and light are not run for it (they are for the image policy);
+    # a condition that also moves the robot is.
+    assert [(c["policy"], c["perturb"]) for c in calls if c["policy"] == "expert"] == [
+        ("expert", None), ("expert", "robot=3"), ("expert", "camera=3,robot=3")]
+    assert len([c for c in calls if c["policy"] == "runs/img"]) == 5
+    by = results["results"]["expert"]
+    assert by["camera=3"] == {"na": rb.NO_IMAGE} and by["light=3"] == {"na": rb.NO_IMAGE}
+    assert by["robot=3"]["drop"]["delta"] == pytest.approx(-0.1)
+    table = (tmp_path / rb.TABLE_FILE).read_text()
+    assert "| camera=3 | 0.500 [" in table and "| n/a (policy reads no image) | – |" in table
+    assert "| **mean over perturbed** | **0.575** | -32.5 | **0.900** | -10.0 |" in table  # over the runs only
+    assert "| reach-v3 | 1.00 | 0.90 (-10) | n/a | n/a | 0.90 (-10) |" in table
+    assert json.loads((tmp_path / rb.RESULTS_FILE).read_text())["results"]["expert"]["light=3"]["na"] == rb.NO_IMAGE
+    assert (tmp_path / rb.PLOT_FILE).stat().st_size > 1000
+    assert rb.policy_reads_images("expert") is False
+    assert rb.policy_reads_images(tmp_path / "no-such-checkpoint") is None  # the evaluation says why
 
 
 def test_cli_arguments_and_early_errors(tmp_path):

@@ -17,7 +17,7 @@ axis's maximum; `spec.AXES`, docs/robustness.md) that acts where it would in the
 
 Randomness comes from the episode seed (`info["seed"]`) on a stream of its own per axis, so it
 is independent of the env's own draws and of the policy's noise. Simulator-specific hooks live
-in `adapters.py` (Meta-World now; LIBERO's place is marked there).
+in `adapters.py` (Meta-World and LIBERO; any gymnasium env for language and sensor noise).
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 The wrappers (one module per axis) hold the perturbation logic and speak MuJoCo; an adapter
 says where things are in one simulator's env: its MuJoCo model and data, the cameras it
 renders, which materials are background, the arm's joints, the movable objects, how to
-re-observe after a state change. Meta-World's is below. LIBERO's goes in `LiberoAdapter`
-(same methods; LIBERO is MuJoCo too, through robosuite: `env.sim.model._model`).
+re-observe after a state change. Meta-World's and LIBERO's (`LiberoAdapter`: robosuite on
+MuJoCo, `env.sim.model._model`) are below; `adapter_for` picks one by the simulator's name.
 
 `Adapter` itself knows no simulator: it serves the axes that need none (language, and sensor
 noise on the observation's images) for any gymnasium env that reports its episode seed.
@@ -40,14 +40,15 @@ class Adapter:
 
     def _unsupported(self, what: str):
         raise UserError(f"the {what} perturbation needs a simulator adapter; {self.name} envs have none "
-                        f"(resvla.envs.perturb.adapters: metaworld)")
+                        f"(resvla.envs.perturb.adapters: metaworld, libero)")
 
     # --- MuJoCo hooks (simulators with an adapter override these) ----------------------------
     def mujoco(self, env) -> tuple[Any, Any]:
         self._unsupported("model")
 
-    def observe(self, env) -> dict:
-        """A fresh observation of the current simulator state (after a state or model edit)."""
+    def observe(self, env, state_changed: bool = True) -> dict:
+        """A fresh observation of the current simulator state after a state edit (`state_changed`)
+        or a model edit that only the cameras can see (camera, light, materials)."""
         self._unsupported("model")
 
     def cameras(self, env) -> list[str]:
@@ -58,6 +59,15 @@ class Adapter:
 
     def render_context(self, env):
         self._unsupported("background")
+
+    def table_height(self, env) -> float:
+        """z of the surface the scene stands on: the camera axis pivots where its view meets it
+        (0: Meta-World's table top)."""
+        return 0.0
+
+    def scene_centre(self, env) -> np.ndarray:
+        """The point the light axis turns light positions about (the table's centre)."""
+        self._unsupported("light")
 
     def place_robot(self, env, hand_offset: np.ndarray, joint_offset: np.ndarray) -> dict:
         self._unsupported("robot")
@@ -76,6 +86,21 @@ class Adapter:
 
     def add_distractors(self, env, count: int):
         self._unsupported("layout")
+
+    def displacement(self, env, body: str, step: float) -> float:
+        """How far the layout axis moves this object: `step` (the axis's distance) unless the
+        simulator treats some objects differently."""
+        return step
+
+    def footprint(self, env, body: str) -> float | None:
+        """Half the distance the layout axis keeps between this object and the next (None: the
+        axis's fixed clearance)."""
+        return None
+
+    def obstacles(self, env) -> list[tuple[np.ndarray, float | None]]:
+        """(xy, footprint) of what placed objects keep clear of; by default the `keep_clear` points
+        with the axis's fixed clearance."""
+        return [(p, None) for p in self.keep_clear(env)]
 
     def moved_object(self, env, old_xy: np.ndarray, new_xy: np.ndarray) -> None:
         """Tell the simulator an object now starts elsewhere (before the move is written)."""
@@ -113,9 +138,9 @@ class MetaWorldAdapter(Adapter):
         mw = self._base(env).unwrapped_metaworld
         return mw.model, mw.data
 
-    def observe(self, env) -> dict:
+    def observe(self, env, state_changed: bool = True) -> dict:
         base = self._base(env)
-        return base.refresh_observation()
+        return base.refresh_observation()  # Meta-World's own refresh serves both cases
 
     def cameras(self, env) -> list[str]:
         camera = self._base(env).camera
@@ -128,6 +153,9 @@ class MetaWorldAdapter(Adapter):
 
     def render_context(self, env):
         return self._base(env).render_context
+
+    def scene_centre(self, env) -> np.ndarray:
+        return np.array([0.0, 0.6, 0.0])  # the table's centre
 
     def arm_dof(self, env) -> int:
         return len(_ARM)
@@ -277,28 +305,258 @@ class DistractorScene:
 
 
 class LiberoAdapter(Adapter):
-    """LIBERO (robosuite on MuJoCo): to be written with the LIBERO env (resvla/envs/libero/env.py).
+    """`resvla.envs.libero.env.LiberoEnv` (robosuite 1.4 on MuJoCo), under any wrappers (SeededScenes).
 
-    Implement the hooks of `Adapter` against it: `mujoco` → (model, data) of `env.sim`; `observe` →
-    the env's observation of the current state; `cameras` → ["agentview"] (the camera LIBERO-Plus
-    moves; not the wrist camera); `background_materials` → the floor/table/wall materials of the
-    scene's arena; `render_context` → robosuite's renderer context (textures are re-uploaded
-    after an edit); `place_robot` → set `robot.init_qpos + offset` through the controller and
-    re-settle; `movable_objects` / `keep_clear` / `table_region` from the task's BDDL regions;
-    `add_distractors` → rebuild with extra objects in the arena (LIBERO-Plus adds them from its
-    object library). Until then the language and sensor-noise axes work on LIBERO envs and the
-    others raise a UserError naming this class."""
+    robosuite's hard reset (LiberoEnv's default) builds a new MjModel, MjData and render context at
+    every reset from the same XML, so every hook looks them up afresh (the wrappers' saved base
+    values, taken from the first model, are those of every later one), and edits made after the
+    reset land in the episode's own model. The perturbations act after LiberoEnv's reset, i.e. after
+    the official initial state is set and the protocol's 10 wait steps have let the objects settle;
+    the step counter, the init-state index and the seed are untouched. Where each axis acts:
+
+      camera      `agentview` (fixed in the world; the wrist camera rides on the hand and is left)
+      light       the arena's lights and the headlight
+      background  the materials of the arena's geoms: floor, walls, table top and legs (not the
+                  robot, the objects or the fixtures)
+      robot       the 7 Panda joints (LIBERO-Plus: joints only; the hand offset is not used), set in
+                  the sim, the OSC controller's nullspace posture and goal moved with them
+      layout      the scene's own objects rearranged (see `movable_objects`); no bodies are added
+    """
 
     name = "libero"
+    ARM_DOF = 7
+    TARGET_SCALE, OTHER_SCALE = 0.5, 1.5  # × the layout axis's displacement (0.02 m per severity step)
+    GAP = 0.01  # m left between two footprints when the layout axis places an object
+
+    @staticmethod
+    def _base(env):
+        base = env.unwrapped
+        if not hasattr(base, "libero_env") or base.libero_env is None:
+            raise UserError(f"not an open LIBERO env: {type(base).__name__}")
+        return base
+
+    def _robosuite(self, env):
+        return self._base(env).libero_env.env
+
+    def task(self, env) -> str:
+        return self._base(env).task.id  # the name `resvla eval` reports and instructions.json is keyed by
+
+    def mujoco(self, env):
+        sim = self._robosuite(env).sim
+        return sim.model._model, sim.data._data
+
+    def observe(self, env, state_changed: bool = True) -> dict:
+        """LiberoEnv's observation after an edit (its cameras re-rendered). After a state edit
+        (robot, layout): mj_forward, then robosuite's observables recomputed (forced: no step in
+        between) as the raw observation LiberoEnv builds from (it has no public refresh).
+        After a model edit only the cameras see (camera, light, background): mj_camlight alone, which
+        places cameras and lights from the bodies' current poses. A full mj_forward there would
+        move every body to the post-step qpos (robosuite observes the pre-integration kinematics of
+        the last step, ≈ 1e-4 apart) and change the next steps' solver warm start: measured, the
+        state then differs from the unperturbed episode's by 1.5e-4."""
+        import mujoco
+
+        base = self._base(env)
+        model, data = self.mujoco(env)
+        if state_changed:
+            mujoco.mj_forward(model, data)
+            base._raw = self._robosuite(env)._get_observations(force_update=True)
+        else:
+            mujoco.mj_camlight(model, data)
+        return base._observation()
+
+    def cameras(self, env) -> list[str]:
+        return ["agentview"]
+
+    def _arena_bodies(self, env) -> set[int]:
+        """Root bodies of the arena (world, table, floor): not the robot, mount, objects or fixtures."""
+        rs = self._robosuite(env)
+        model, _ = self.mujoco(env)
+        scene = {o.root_body for o in (*rs.objects_dict.values(), *rs.fixtures_dict.values())}
+        roots = {int(r) for r in model.body_rootid}
+        return {r for r in roots if model.body(r).name not in scene
+                and not model.body(r).name.startswith(("robot0_", "gripper0_", "mount0_"))}
+
+    def background_materials(self, env) -> list[str]:
+        model, _ = self.mujoco(env)
+        arena = self._arena_bodies(env)
+        mats = {int(model.geom_matid[g]) for g in range(model.ngeom)
+                if int(model.body_rootid[model.geom_bodyid[g]]) in arena and model.geom_matid[g] >= 0}
+        return [model.material(m).name for m in sorted(mats)]
+
+    def render_context(self, env):
+        """The offscreen renderer's MjrContext (made current: textures are uploaded to it), or None
+        when the env renders nothing (cameras=None) or has not yet made one."""
+        ctx = getattr(self._robosuite(env).sim, "_render_context_offscreen", None)
+        if ctx is None:
+            return None
+        ctx.gl_ctx.make_current()
+        return ctx.con
+
+    def _table(self, env) -> tuple[np.ndarray, np.ndarray | None]:
+        """(centre of the top surface, half sizes in xy or None): the arena's table, or the floor
+        (libero_object's EmptyArena) at z = 0."""
+        arena = self._robosuite(env).model.mujoco_arena
+        size, offset = getattr(arena, "table_full_size", None), getattr(arena, "table_offset", None)
+        if size is None or offset is None:
+            return np.zeros(3), None
+        return np.asarray(offset, dtype=np.float64), np.asarray(size, dtype=np.float64)[:2] / 2
+
+    def table_height(self, env) -> float:
+        return float(self._table(env)[0][2])
+
+    def scene_centre(self, env) -> np.ndarray:
+        return self._table(env)[0].copy()
+
+    def arm_dof(self, env) -> int:
+        return self.ARM_DOF
+
+    def place_robot(self, env, hand_offset: np.ndarray, joint_offset: np.ndarray) -> dict:
+        """Start joints = the episode's start joints + `joint_offset` (LIBERO-Plus: default + 0.1 ×
+        a random unit direction), clipped to the joint ranges, at rest; the OSC controller takes
+        them as its nullspace posture and holds the hand where it now is (as robosuite's own reset
+        does for `init_qpos`). `hand_offset` is not used: LIBERO-Plus perturbs the joints only."""
+        import mujoco
+
+        rs = self._robosuite(env)
+        robot = rs.robots[0]
+        model, data = self.mujoco(env)
+        qadr, vadr = list(robot._ref_joint_pos_indexes), list(robot._ref_joint_vel_indexes)
+        lo, hi = model.jnt_range[list(robot._ref_joint_indexes)].T
+        start = data.qpos[qadr].copy()
+        data.qpos[qadr] = np.clip(start + joint_offset, lo, hi)
+        data.qvel[vadr] = 0.0
+        mujoco.mj_forward(model, data)
+        robot.controller.update(force=True)
+        robot.controller.update_initial_joints(data.qpos[qadr].copy())  # also resets the OSC goal
+        eef = data.site_xpos[model.site(robot.controller.eef_name).id].copy()
+        return {"hand_offset": None, "start_joints": start.round(4).tolist(),
+                "joints": data.qpos[qadr].round(4).tolist(), "eef": eef.round(4).tolist()}
+
+    # --- layout ----------------------------------------------------------------------------------
+    # A compiled MjModel cannot gain bodies, and robosuite builds LIBERO's model from the task's BDDL
+    # file: adding distractors means writing a new BDDL file with extra objects (as LIBERO-Plus does,
+    # from its object library) AND new initial states, since the official 50 are flat qpos vectors
+    # of the original model (one more free joint and `set_init_state` no longer fits). So the layout
+    # axis does not add bodies here: the scene's own non-target objects (LIBERO scenes have 2-6 of
+    # them) are the distractors and are moved further, the task's objects a little. The success
+    # predicate (the BDDL goal, evaluated on the current poses) and the init states are untouched.
+
+    def _targets(self, env) -> set[str]:
+        """The objects the task is about: BDDL obj_of_interest and every name in the goal state."""
+        rs = self._robosuite(env)
+        names = set(getattr(rs, "obj_of_interest", []) or [])
+
+        def walk(x):
+            if isinstance(x, str):
+                names.add(x)
+            elif isinstance(x, (list, tuple)):
+                for y in x:
+                    walk(y)
+        walk(rs.parsed_problem.get("goal_state", []))
+        return names & set(rs.objects_dict)
+
+    def _object_geoms(self, env, name: str) -> list[int]:
+        rs = self._robosuite(env)
+        model, _ = self.mujoco(env)
+        root = model.body(rs.objects_dict.get(name, rs.fixtures_dict.get(name)).root_body).id
+        return [g for g in range(model.ngeom) if model.body_rootid[model.geom_bodyid[g]] == root]
+
+    def _resting(self, env) -> list[str]:
+        """Free objects that touch the arena (table or floor) and nothing else but the arena: moving
+        them in xy keeps them standing. Objects on or in something (a plate, a cabinet, a basket), or
+        leaning on a neighbour, stay."""
+        rs = self._robosuite(env)
+        model, data = self.mujoco(env)
+        arena = self._arena_bodies(env)
+        owner = {g: n for n in rs.objects_dict for g in self._object_geoms(env, n)}
+        on_arena, on_other = set(), set()
+        for i in range(data.ncon):
+            a, b = int(data.contact[i].geom1), int(data.contact[i].geom2)
+            for g, h in ((a, b), (b, a)):
+                if g in owner:
+                    (on_arena if int(model.body_rootid[model.geom_bodyid[h]]) in arena else on_other).add(owner[g])
+        free = {n for n in rs.objects_dict
+                if any(model.jnt_type[j] == 0 for j in range(model.njnt)
+                       if model.body_rootid[model.jnt_bodyid[j]] == model.body(rs.objects_dict[n].root_body).id)}
+        return [n for n in rs.objects_dict if n in free and n in on_arena and n not in on_other]
+
+    def movable_objects(self, env) -> list[tuple[str, int]]:
+        """(root body, qpos address) of the resting free objects, the task's objects first."""
+        rs = self._robosuite(env)
+        model, _ = self.mujoco(env)
+        targets = self._targets(env)
+        out = []
+        for name in sorted(self._resting(env), key=lambda n: n not in targets):
+            body = model.body(rs.objects_dict[name].root_body)
+            out.append((body.name, int(model.jnt_qposadr[body.jntadr[0]])))
+        return out
+
+    def _name_of(self, env, body: str) -> str:
+        rs = self._robosuite(env)
+        return next(n for n, o in (*rs.objects_dict.items(), *rs.fixtures_dict.items()) if o.root_body == body)
+
+    def displacement(self, env, body: str, step: float) -> float:
+        """The task's objects move `TARGET_SCALE` × the axis's distance, the others `OTHER_SCALE` ×."""
+        return step * (self.TARGET_SCALE if self._name_of(env, body) in self._targets(env) else self.OTHER_SCALE)
+
+    def footprint(self, env, body: str) -> float:
+        """Radius in xy of the object's geoms' bounding boxes about its body position, + half the gap."""
+        model, data = self.mujoco(env)
+        bid = model.body(body).id
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+        radius = 0.0
+        for g in self._object_geoms(env, self._name_of(env, body)):
+            centre, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
+            corners = (centre + signs * half) @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+            radius = max(radius, float(np.linalg.norm(corners[:, :2] - data.xpos[bid][:2], axis=1).max()))
+        return radius + self.GAP / 2
+
+    def obstacles(self, env) -> list[tuple[np.ndarray, float]]:
+        """What placed objects keep clear of: the fixtures (cabinets, stoves, racks) and the objects
+        that do not move (on or in something), each as (xy, footprint). The hand starts well above
+        the table (≥ 20 cm in every suite), so it is no obstacle."""
+        rs = self._robosuite(env)
+        model, data = self.mujoco(env)
+        moving = {b for b, _ in self.movable_objects(env)}
+        out = []
+        for obj in (*rs.fixtures_dict.values(), *rs.objects_dict.values()):
+            if obj.root_body not in moving:
+                out.append((data.xpos[model.body(obj.root_body).id][:2].copy(), self.footprint(env, obj.root_body)))
+        return out
+
+    def keep_clear(self, env) -> list[np.ndarray]:
+        return [xy for xy, _ in self.obstacles(env)]
+
+    def table_region(self, env) -> tuple[np.ndarray, np.ndarray]:
+        """Where objects may be put: the box around the scene's objects (the task's placement
+        regions, within the arm's reach) grown by 5 cm, inside the table top less 5 cm."""
+        rs = self._robosuite(env)
+        model, data = self.mujoco(env)
+        xy = np.array([data.xpos[model.body(o.root_body).id][:2] for o in rs.objects_dict.values()])
+        low, high = xy.min(0) - 0.05, xy.max(0) + 0.05
+        centre, half = self._table(env)
+        if half is not None:
+            low, high = np.maximum(low, centre[:2] - half + 0.05), np.minimum(high, centre[:2] + half - 0.05)
+        return low, high
+
+    def add_distractors(self, env, count: int):
+        return env  # no bodies are added (see above): the scene's non-target objects serve
+
+    def distractors(self, env) -> list[tuple[str, int]]:
+        return []
 
 
 ADAPTERS: dict[str, type[Adapter]] = {"metaworld": MetaWorldAdapter, "libero": LiberoAdapter, "gym": Adapter}
 
 
 def adapter_for(env, simulator: str | None = None) -> Adapter:
-    """The adapter by name, or (None) by the env's type: Meta-World, else the generic one."""
+    """The adapter by name (`resvla.envs.make_env` passes its simulator row's name: "metaworld",
+    "libero"), or (None) by the env's type: Meta-World, LIBERO, else the generic one."""
     if simulator is None:
-        simulator = "metaworld" if hasattr(env.unwrapped, "unwrapped_metaworld") else "gym"
+        base = env.unwrapped
+        simulator = ("metaworld" if hasattr(base, "unwrapped_metaworld") else
+                     "libero" if hasattr(base, "libero_env") else "gym")
     if simulator not in ADAPTERS:
         raise UserError(f"no perturbation adapter for simulator {simulator!r}; adapters: {', '.join(ADAPTERS)}")
     return ADAPTERS[simulator]()

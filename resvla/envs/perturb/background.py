@@ -92,7 +92,7 @@ class BackgroundPerturbation(Perturbation):
             for t in self.textures:
                 mujoco.mjr_uploadTexture(model, ctx, t)
         self.drawn = drawn
-        return self.adapter.observe(self.env)
+        return self.adapter.observe(self.env, state_changed=False)
 
     def close(self):
         # Leave the model as built (an env closed and reopened elsewhere sees no leftovers).

@@ -5,7 +5,8 @@ Severity s (0–5) of the camera the policy looks through (LIBERO-Plus: the agen
   pitch   rotation about the camera's horizontal axis through the pivot (elevation), ±3°·s
   dolly   distance to the pivot × (1 ± 0.05·s)
 each of size s·step × U(0.75, 1) and random side, drawn per episode. The pivot is where the
-optical axis meets the table plane (z = 0), so the scene stays in view; only `cam_pos` and
+optical axis meets the table plane (the adapter's `table_height`: Meta-World z = 0, LIBERO the
+table top or the floor), so the scene stays in view; only `cam_pos` and
 `cam_quat` of that camera change. Cameras riding on the robot (Meta-World's gripperPOV,
 behindGripper) do not move with their mount being bumped: asking for them is a UserError.
 """
@@ -50,10 +51,11 @@ def pivot_of(pos: np.ndarray, quat: np.ndarray, plane_z: float = TABLE_Z) -> np.
     return pos + forward
 
 
-def moved_pose(pos: np.ndarray, quat: np.ndarray, yaw: float, pitch: float, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """(pos, quat) after yawing by `yaw` and pitching by `pitch` (radians) about the pivot and
-    moving to `scale` × the distance from it."""
-    pivot = pivot_of(pos, quat)
+def moved_pose(pos: np.ndarray, quat: np.ndarray, yaw: float, pitch: float, scale: float,
+               plane_z: float = TABLE_Z) -> tuple[np.ndarray, np.ndarray]:
+    """(pos, quat) after yawing by `yaw` and pitching by `pitch` (radians) about the pivot (on the
+    plane z = plane_z) and moving to `scale` × the distance from it."""
+    pivot = pivot_of(pos, quat, plane_z)
     right = _rotate(quat, np.array([1.0, 0.0, 0.0]))
     q = _mul(_quat(np.array([0.0, 0.0, 1.0]), yaw), _quat(right, pitch))
     new_pos = pivot + scale * _rotate(q, pos - pivot)
@@ -91,8 +93,10 @@ class CameraPerturbation(Perturbation):
         yaw = signed(rng, YAW_DEG * s)
         pitch = signed(rng, PITCH_DEG * s)
         scale = 1.0 + signed(rng, DOLLY * s)
+        plane = self.adapter.table_height(self.env)
         for k, cid in enumerate(self.ids):
-            pos, quat = moved_pose(self.base_pos[k], self.base_quat[k], np.deg2rad(yaw), np.deg2rad(pitch), scale)
+            pos, quat = moved_pose(self.base_pos[k], self.base_quat[k], np.deg2rad(yaw), np.deg2rad(pitch), scale,
+                                   plane)
             model.cam_pos[cid], model.cam_quat[cid] = pos, quat
         self.drawn = {"yaw_deg": round(yaw, 3), "pitch_deg": round(pitch, 3), "distance_scale": round(scale, 4)}
-        return self.adapter.observe(self.env)  # mj_forward moves the camera, then a fresh frame
+        return self.adapter.observe(self.env, state_changed=False)  # the camera moved, then a fresh frame

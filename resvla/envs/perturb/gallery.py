@@ -1,7 +1,9 @@
-"""The image grid of docs/robustness.md: every axis at a few severities on one Meta-World scene,
-rendered through the wrappers themselves (and the language axis's rewrites as text).
+"""The image grids of docs/robustness.md: every axis at a few severities on one scene, rendered
+through the wrappers themselves (and the language axis's rewrites as text).
 
     python -m resvla.envs.perturb.gallery docs/img/robustness_grid.png [--task reach-v3] [--seed 7]
+    python -m resvla.envs.perturb.gallery docs/img/robustness_libero_grid.png --task libero_spatial/0 \
+        --seed 0 --size 128        # LIBERO: the agent-view camera, official initial state 0
 """
 
 from __future__ import annotations
@@ -18,8 +20,14 @@ from resvla.envs.perturb.spec import AXES
 SCENE_AXES = ("camera", "robot", "light", "background", "layout")
 
 
+def _is_libero(task: str) -> bool:
+    return task.startswith("libero_")
+
+
 def frames(task: str, seed: int, size: int, severities: dict[str, list[int]]) -> dict[str, list[np.ndarray]]:
     """{row name: [frame at each severity]}; sensor noise gets one row per kind."""
+    if _is_libero(task):
+        return libero_frames(task, seed, size, severities)
     from resvla.envs import make_env
     from resvla.envs.perturb import wrap
     from resvla.envs.protocol import IMAGE_PREFIX
@@ -42,14 +50,61 @@ def frames(task: str, seed: int, size: int, severities: dict[str, list[int]]) ->
     return rows
 
 
+def libero_frames(task: str, seed: int, size: int, severities: dict[str, list[int]]) -> dict[str, list[np.ndarray]]:
+    """As `frames`, on one LIBERO env (agent-view camera, official initial state `seed`). A LIBERO build
+    and hard reset take seconds, so one env with robosuite's soft reset serves every frame, each
+    wrapper's model edits undone (and the textures re-uploaded) before the next."""
+    import mujoco
+
+    from resvla.envs.libero.env import LiberoEnv
+    from resvla.envs.perturb import wrap
+    from resvla.envs.perturb.background import BackgroundPerturbation
+    from resvla.envs.perturb.base import Perturbation
+
+    key = "observation.images.image"
+    env = LiberoEnv(task, cameras=("agent",), image_size=size, hard_reset=False)
+
+    def undo(w):
+        while isinstance(w, Perturbation):
+            if w.severity:
+                w.before_reset()
+                if isinstance(w, BackgroundPerturbation):
+                    ctx = w.adapter.render_context(w.env)
+                    for t in w.textures:
+                        mujoco.mjr_uploadTexture(w.adapter.mujoco(w.env)[0], ctx, t)
+            w = w.env
+
+    rows: dict[str, list[np.ndarray]] = {}
+    try:
+        env.reset(seed=seed)
+        for axis in SCENE_AXES:
+            rows[axis] = []
+            for s in severities[axis]:
+                w = wrap(env, [(axis, s)], simulator="libero")
+                rows[axis].append(w.reset(seed=seed)[0][key])
+                undo(w)
+        for kind in KINDS:
+            rows[f"noise: {kind}"] = [SensorNoisePerturbation(env, s, adapter_for(env), kind=kind).reset(seed=seed)[0][key]
+                                      for s in severities["sensor_noise"]]
+    finally:
+        env.close()
+    return rows
+
+
 def language_examples(task: str, seed: int, severities: list[int]) -> list[tuple[int, str]]:
-    from resvla.envs.metaworld.instructions import instruction_for
     from resvla.envs.perturb.base import STREAM
     from resvla.envs.perturb.language import rewrite
 
+    if _is_libero(task):
+        from resvla.envs.libero.suites import get_task
+
+        text = get_task(task).instruction
+    else:
+        from resvla.envs.metaworld.instructions import instruction_for
+
+        text = instruction_for(task)
     axis_id = list(AXES).index("language")
-    return [(s, rewrite(instruction_for(task), s, np.random.default_rng([seed, STREAM, axis_id]))[0])
-            for s in severities]
+    return [(s, rewrite(text, s, np.random.default_rng([seed, STREAM, axis_id]))[0]) for s in severities]
 
 
 def draw(rows: dict[str, list[np.ndarray]], severities: dict[str, list[int]], path: Path) -> None:
@@ -59,7 +114,8 @@ def draw(rows: dict[str, list[np.ndarray]], severities: dict[str, list[int]], pa
     from matplotlib.figure import Figure
 
     ncol = max(len(v) for v in rows.values())
-    fig = Figure(figsize=(2.0 * ncol + 1.2, 2.0 * len(rows)), layout="constrained")
+    tile = 1.5 if max(max(i.shape[0] for i in v) for v in rows.values()) <= 128 else 2.0  # inches per tile
+    fig = Figure(figsize=(tile * ncol + 1.2, tile * len(rows)), layout="constrained")
     axes = fig.subplots(len(rows), ncol, squeeze=False)
     for r, (name, imgs) in enumerate(rows.items()):
         sev = severities["sensor_noise" if name.startswith("noise") else name]
@@ -85,6 +141,10 @@ def main(argv: list[str] | None = None) -> int:
     severities["sensor_noise"] = [0, 2, 6, 10]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     draw(frames(args.task, args.seed, args.size, severities), severities, args.out)
+    if _is_libero(args.task):  # 256 colours: a third of the size, for the docs
+        from PIL import Image
+
+        Image.open(args.out).convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT).save(args.out, optimize=True)
     for s, text in language_examples(args.task, args.seed, [0, 1, 3, 5]):
         print(f"language={s}: {text}")
     return 0

@@ -5,7 +5,8 @@ Severity s (0–5), drawn per episode, applied to the MuJoCo model's lights and 
              s = 5 is ×2.8 brighter or ×0.35 darker)
   colour     the same lights tinted by 1 + 0.08·s·u (u a random unit RGB direction, the tint
              normalised to mean 1: hue changes, brightness does not)
-  direction  each model light's direction (and position, about the table centre) turned by
+  direction  each model light's direction (and position, about the table centre: the adapter's
+             `scene_centre`) turned by
              10°·s about a random axis, kept pointing downward
 Only `model.light_*` and `model.vis.headlight` change. Shadows are not varied: the env renders
 without a shadow map for speed (resvla.envs.metaworld.env._fast_rendering).
@@ -19,7 +20,6 @@ import numpy as np
 from resvla.envs.perturb.base import Perturbation, signed, unit_vector
 
 INTENSITY_LOG2, TINT, TURN_DEG = 0.3, 0.08, 10.0  # per severity step
-CENTRE = np.array([0.0, 0.6, 0.0])  # the table's centre (Meta-World)
 
 
 def _turn(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
@@ -62,6 +62,7 @@ class LightPerturbation(Perturbation):
         h.diffuse[:] = np.clip(self.base_head[1] * gain, 0.0, 1.5)
         h.specular[:] = np.clip(self.base_head[2] * gain, 0.0, 1.5)
         turns = []
+        centre = self.adapter.scene_centre(self.env)
         for i in range(model.nlight):
             angle = np.deg2rad(TURN_DEG * s * rng.uniform(0.75, 1.0))
             axis = unit_vector(rng, 3)
@@ -69,7 +70,7 @@ class LightPerturbation(Perturbation):
             if d[2] > -0.2:  # keep it shining down onto the scene
                 d[2] = -0.2
             model.light_dir[i] = d / np.linalg.norm(d)
-            model.light_pos[i] = CENTRE + _turn(self.base["light_pos"][i] - CENTRE, axis, angle)
+            model.light_pos[i] = centre + _turn(self.base["light_pos"][i] - centre, axis, angle)
             turns.append(round(float(np.rad2deg(angle)), 2))
         self.drawn = {"intensity": round(float(factor), 4), "tint": tint.round(4).tolist(), "turn_deg": turns}
-        return self.adapter.observe(self.env)
+        return self.adapter.observe(self.env, state_changed=False)
