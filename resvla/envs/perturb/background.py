@@ -69,6 +69,16 @@ class BackgroundPerturbation(Perturbation):
         for t, data in self.base_tex.items():
             self._tex(model, t)[:] = data
 
+    def _upload(self, model) -> None:
+        ctx = self.adapter.render_context(self.env)
+        if ctx is not None:  # a context made later uploads the model's (edited) textures itself
+            for t in self.textures:
+                mujoco.mjr_uploadTexture(model, ctx, t)
+
+    def restore(self) -> None:
+        self.before_reset()
+        self._upload(self.adapter.mujoco(self.env)[0])
+
     def on_reset(self, obs, info, rng):
         model, _ = self.adapter.mujoco(self.env)
         s = self.severity
@@ -87,10 +97,7 @@ class BackgroundPerturbation(Perturbation):
             mixed = (1 - weight) * base[..., :3] / 255.0 + weight * img
             self._tex(model, t)[..., :3] = np.clip(mixed * 255.0 + 0.5, 0, 255).astype(np.uint8)
             drawn[model.texture(t).name or f"texture{t}"] = {"pattern": kind}
-        ctx = self.adapter.render_context(self.env)
-        if ctx is not None:  # a context made later uploads the model's (edited) textures itself
-            for t in self.textures:
-                mujoco.mjr_uploadTexture(model, ctx, t)
+        self._upload(model)
         self.drawn = drawn
         return self.adapter.observe(self.env, state_changed=False)
 

@@ -69,11 +69,24 @@ class Perturbation(gym.Wrapper):
     def before_reset(self) -> None:
         pass
 
+    def restore(self) -> None:
+        """Leave the env's model as built (what `before_reset` undoes, and whatever else the axis changed
+        outside the model: uploaded textures), so the same env can serve another wrapper."""
+        self.before_reset()
+
     def on_reset(self, obs: dict, info: dict, rng: np.random.Generator) -> dict:
         return obs
 
     def on_step(self, obs: dict) -> dict:
         return obs
+
+
+def undo(wrapper) -> None:
+    """Restore every perturbation of a wrapper stack that acted (severity > 0), outermost first."""
+    while isinstance(wrapper, Perturbation):
+        if wrapper.severity:
+            wrapper.restore()
+        wrapper = wrapper.env
 
 
 def unit_vector(rng: np.random.Generator, dim: int) -> np.ndarray:

@@ -54,25 +54,12 @@ def libero_frames(task: str, seed: int, size: int, severities: dict[str, list[in
     """As `frames`, on one LIBERO env (agent-view camera, official initial state `seed`). A LIBERO build
     and hard reset take seconds, so one env with robosuite's soft reset serves every frame, each
     wrapper's model edits undone (and the textures re-uploaded) before the next."""
-    import mujoco
-
     from resvla.envs.libero.env import LiberoEnv
     from resvla.envs.perturb import wrap
-    from resvla.envs.perturb.background import BackgroundPerturbation
-    from resvla.envs.perturb.base import Perturbation
+    from resvla.envs.perturb.base import undo
 
     key = "observation.images.image"
     env = LiberoEnv(task, cameras=("agent",), image_size=size, hard_reset=False)
-
-    def undo(w):
-        while isinstance(w, Perturbation):
-            if w.severity:
-                w.before_reset()
-                if isinstance(w, BackgroundPerturbation):
-                    ctx = w.adapter.render_context(w.env)
-                    for t in w.textures:
-                        mujoco.mjr_uploadTexture(w.adapter.mujoco(w.env)[0], ctx, t)
-            w = w.env
 
     rows: dict[str, list[np.ndarray]] = {}
     try:

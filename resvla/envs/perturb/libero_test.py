@@ -5,7 +5,6 @@ Skipped without the `libero` extra. One env for the module (a build is seconds):
 model rebuild) is bit-reproducible after the first reset, so the tests share it, and each undoes its model
 edits when done; the tests that move the sim's state (layout, robot, every axis at once) run last."""
 
-import mujoco
 import numpy as np
 import pytest
 
@@ -15,8 +14,7 @@ pytest.importorskip("robosuite")
 from resvla.envs.libero.env import LiberoEnv  # noqa: E402
 from resvla.envs.perturb import ADAPTERS, AXES, INFO_KEY, wrap  # noqa: E402
 from resvla.envs.perturb.adapters import LiberoAdapter, adapter_for  # noqa: E402
-from resvla.envs.perturb.background import BackgroundPerturbation  # noqa: E402
-from resvla.envs.perturb.base import Perturbation  # noqa: E402
+from resvla.envs.perturb.base import undo  # noqa: E402
 from resvla.envs.perturb.camera import pivot_of  # noqa: E402
 
 AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
@@ -62,18 +60,6 @@ def _model(env) -> dict:
     return {k: getattr(model, k).copy() for k in MODEL} | {"tex_data": model.tex_data.copy()}
 
 
-def _undo(w):
-    """Leave the shared env's model (and its uploaded textures) as built."""
-    while isinstance(w, Perturbation):
-        if w.severity:
-            w.before_reset()
-            if isinstance(w, BackgroundPerturbation):
-                ctx = w.adapter.render_context(w.env)
-                for t in w.textures:
-                    mujoco.mjr_uploadTexture(_sim(w.env)[0], ctx, t)
-        w = w.env
-
-
 def _changed(before: dict, after: dict) -> set[str]:
     return {k for k in before if not np.array_equal(before[k], after[k])}
 
@@ -112,7 +98,7 @@ def test_camera_moves_the_agentview_camera_only(env, plain):
         assert all(np.array_equal(x[STATE], y[STATE]) and np.array_equal(x[WRIST], y[WRIST]) for x, y in zip(a, b))
         assert np.abs(a[0][AGENT].astype(int) - b[0][AGENT]).mean() > 5
     finally:
-        _undo(w)
+        undo(w)
     assert not _changed(before, _model(env))
 
 
@@ -126,7 +112,7 @@ def test_light_changes_the_lights_only(env, plain):
         assert all(np.array_equal(x[STATE], y[STATE]) for x, y in zip(a, b))
         assert np.abs(a[0][AGENT].astype(int) - b[0][AGENT]).mean() > 2
     finally:
-        _undo(w)
+        undo(w)
 
 
 def test_background_recolours_the_arena_only(env, plain):
@@ -146,7 +132,7 @@ def test_background_recolours_the_arena_only(env, plain):
         assert all(np.array_equal(x[STATE], y[STATE]) for x, y in zip(a, b))
         assert np.abs(a[0][AGENT].astype(int) - b[0][AGENT]).mean() > 5
     finally:
-        _undo(w)
+        undo(w)
     assert not _changed(before, _model(env))
 
 
@@ -241,4 +227,4 @@ def test_the_same_seed_gives_the_same_perturbed_episode(env):
         assert all(_same(x, y) for x, y in zip(first, again)) and info_again == info
         assert not _changed(model, _model(env))
     finally:
-        _undo(w)
+        undo(w)
