@@ -96,3 +96,18 @@ def gumbel_cutoff_mask(logits: torch.Tensor, n: int, tau: float, hard_sample: bo
     mask = onehot.flip(-1).cumsum(-1).flip(-1)  # reverse cumulative sum
     k = onehot.argmax(-1) + 1
     return mask[..., None], k
+
+
+def cutoff(coef: torch.Tensor, logits: torch.Tensor | None, k: int, tau: float,
+           hard_sample: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Keep the low band of DCT coefficients (B, T, D): below the learned per-sample cutoff drawn
+    from `logits` (`gumbel_cutoff_mask`), or below the fixed `k` when there are no logits.
+    Returns (masked coefficients, the mask, k per sample)."""
+    B, T = coef.shape[:2]
+    if logits is not None:
+        mask, ks = gumbel_cutoff_mask(logits, T, tau, hard_sample)
+    else:
+        mask = lowpass_mask(k, T, coef.device)[None]
+        ks = torch.full((B,), k, device=coef.device)
+    return coef * mask.float(), mask, ks
+

@@ -47,11 +47,6 @@ class IntentAnchor(nn.Module):
         # fp32 from here on under bf16 autocast: the coefficients, the cutoff's logits and the mask
         # (spectral.idct runs in fp32 outside autocast).
         coef = self.decoder(x[:, :n_q].flatten(1)).view(B, self.T, self.D).float()
-        if self.cutoff_head is not None:
-            logits = self.cutoff_head(x[:, -1]).float()
-            mask, k = spectral.gumbel_cutoff_mask(logits, self.T, self.tau, self.training)
-        else:
-            mask = spectral.lowpass_mask(self.k, self.T, coef.device)[None]
-            k = torch.full((B,), self.k, device=coef.device)
-        coef = coef * mask.float()
+        logits = self.cutoff_head(x[:, -1]).float() if self.cutoff_head is not None else None
+        coef, mask, k = spectral.cutoff(coef, logits, self.k, self.tau, self.training)
         return spectral.idct(coef), coef, mask, k

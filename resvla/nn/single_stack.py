@@ -153,13 +153,8 @@ class SingleStack(FlowExpert):
         n_q = self.queries.shape[0]
         # fp32 from here on under bf16 autocast, as in IntentAnchor.
         coef = self.anchor_head(x[:, s:s + n_q]).view(B, self.T, self.D).float()
-        if self.cutoff_selector is not None:
-            logits = self.cutoff_selector(x[:, -1]).float()
-            lowpass, k = spectral.gumbel_cutoff_mask(logits, self.T, self.tau, self.training)
-        else:
-            lowpass = spectral.lowpass_mask(self.k, self.T, coef.device)[None]
-            k = torch.full((B,), self.k, device=coef.device)
-        coef = coef * lowpass.float()
+        logits = self.cutoff_selector(x[:, -1]).float() if self.cutoff_selector is not None else None
+        coef, lowpass, k = spectral.cutoff(coef, logits, self.k, self.tau, self.training)
         memory = x[:, :s] if s else None
         if memory is not None and self.detach_memory:
             memory = memory.detach()
