@@ -406,8 +406,17 @@ def collect_results(study: Study, out: Path, dataset: Path) -> list[dict]:
             rows.append({"arm": arm, "label": ARMS[arm].label, "variant": ARMS[arm].variant,
                          "nfe": used_nfe if VARIANTS[ARMS[arm].variant].flow else None,
                          **_pooled(summaries), "ms_per_chunk": sum(latencies) / len(latencies),
-                         "per_task": _per_task(summaries), **arm_info(policy_dir)})
+                         "per_task": _per_task(summaries), **arm_info(policy_dir),
+                         "ms_per_step": train_step_ms([run_dir(out, arm, seed) for seed in study.seeds])})
     return rows
+
+
+def train_step_ms(run_dirs: list[Path]) -> float | None:
+    """Median training step (ms) over the runs' logged steps: a fair report shows what each arm costs
+    to train, not only what it scores. Measured while the other arms trained alongside (see `--workers`)."""
+    times = [1000.0 / r["steps_per_s"] for d in run_dirs for r in read_jsonl(Path(d) / TRAIN_LOG)
+             if r.get("steps_per_s")]
+    return statistics.median(times) if times else None
 
 
 def arm_info(policy_dir: Path) -> dict:
@@ -429,10 +438,12 @@ def arms_table(rows: list[dict]) -> str:
     for r in rows:
         seen.setdefault(r["arm"], r)
     return markdown_table(["policy", "variant / preset", "trainable parameters", "expert (blocks × width)",
-                           "time sampler"],
+                           "time sampler", "train step (ms)"],
                           [[r["label"], f"{r['variant']} / {r.get('preset', '–')}",
                             f"{r['params']:,}" if r.get("params") else "–", r.get("expert", "–"),
-                            r.get("time_sampler") or "–"] for r in seen.values()], "llrll")
+                            r.get("time_sampler") or "–",
+                            f"{r['ms_per_step']:.0f}" if r.get("ms_per_step") else "–"] for r in seen.values()],
+                          "llrllr")
 
 
 def _default_nfe(policy_dir: Path) -> int:

@@ -1,6 +1,7 @@
-"""`resvla quickstart`: ResVLA vs the π0-style baseline on MT10, end to end, in about 20 minutes on a CPU.
+"""`resvla quickstart`: ResVLA vs the π0-style baseline on MT10, end to end, in about 10–20 minutes on a CPU.
 
-    resvla quickstart                      # runs/quickstart: 1400 steps per policy, ~20 min on 2 cores
+    resvla quickstart                      # runs/quickstart: 4 policies × 1400 steps, ~10 min on 2 idle cores
+    resvla quickstart --arms resvla-paper,pi0   # the two-arm comparison only (half the time)
     resvla quickstart --steps 3000         # another fixed step count
     resvla quickstart --minutes 60         # fit the step count to a time budget instead
 
@@ -10,8 +11,9 @@ and fits the steps to the budget, which makes the study depend on the machine's 
 
 Stages: collect MT10 scripted demonstrations (39-d state + instruction, no camera:
 see docs/experiments.md for why) → (with --minutes: measure a training step of each policy and fit
-the step count to the time budget) → train ResVLA (paper preset) and π0-style with
-the same data, network, steps, batch and seed, evaluating both in closed loop along
+the step count to the time budget) → train ResVLA (paper and release presets), π0-style and
+π0-style with ResVLA's trainable parameter count (its expert deepened/widened: policy/match.py) with
+the same data, network, steps, batch and seed, evaluating each in closed loop along
 the way → evaluate the final policies at several NFE on the same evaluation seeds
 → OUT/results.md, results.json, success_vs_step.png, nfe.png.
 
@@ -37,8 +39,11 @@ from resvla.studies.report import results_table
 from resvla.train import config as tc
 from resvla.train.trainer import TRAIN_LOG
 
-ARMS = ("resvla-paper", "pi0")
-NFES = {"resvla-paper": [1, 4], "pi0": [1, 4, 10]}
+# ResVLA with the paper's and the released code's settings, π0-style as the paper's baseline, and π0-style
+# with its expert grown to ResVLA's trainable parameters (within 2 %), so that capacity is not what tells
+# them apart (issue #14). `--arms` picks a subset (e.g. resvla-paper,pi0: the earlier two-arm quickstart).
+ARMS = ("resvla-paper", "resvla-release", "pi0", "pi0-matched")
+NFES = {"resvla-paper": [1, 4], "resvla-release": [1, 4], "pi0": [1, 4, 10], "pi0-matched": [1, 4, 10]}
 DEFAULTS = dict(demos_per_task=50, batch_size=128, eval_episodes=2, final_episodes=20)
 # Minutes of the budget that do not scale with the step count: collection, calibration, the
 # periodic evaluations, the final evaluations still running after the last training ends, and
@@ -97,11 +102,26 @@ def _merged(base: dict, extra: dict) -> dict:
 
 def make_study(steps: int, args, eval_points: int = 4) -> ex.Study:
     policy, train = parse_overrides(args.overrides)
-    return ex.Study(name="quickstart", suite=args.suite, arms=ARMS, nfes=dict(NFES), seeds=(0,), steps=steps,
+    arms = parse_arms(args.arms)
+    return ex.Study(name="quickstart", suite=args.suite, arms=arms, nfes={a: NFES[a] for a in arms}, seeds=(0,),
+                    steps=steps,
                     eval_every=max(1, steps // eval_points), demos_per_task=args.episodes_per_task,
                     batch_size=args.batch_size, eval_episodes=DEFAULTS["eval_episodes"],
                     final_episodes=args.eval_episodes,
                     policy=_merged(ex.CPU_POLICY, policy), train_overrides=train)
+
+
+def parse_arms(text: str | None) -> tuple[str, ...]:
+    """`--arms resvla-paper,pi0` → the arms, in the quickstart's order; unknown or missing names in one line."""
+    if text is None:
+        return ARMS
+    names = [a.strip() for a in text.split(",") if a.strip()]
+    unknown = [a for a in names if a not in NFES]
+    if unknown or not names:
+        raise UserError(f"--arms: unknown arm(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(ARMS)}")
+    if "pi0-matched" in names and "resvla-paper" not in names:
+        raise UserError("--arms: pi0-matched is sized to resvla-paper's parameters; add resvla-paper")
+    return tuple(a for a in ARMS if a in names)
 
 
 def checks(rows: list[dict], curves: dict[str, list[dict]]) -> list[dict]:
@@ -116,11 +136,14 @@ def checks(rows: list[dict], curves: dict[str, list[dict]]) -> list[dict]:
         out.append({"name": "ResVLA NFE 1 keeps ≥ 90 % of its NFE-4 success", "value": ratio,
                     "text": f"{r1['success']:.3f} / {r4['success']:.3f} = {ratio:.2f}", "ok": ratio >= 0.9})
     p10 = row("pi0", 10)
-    if r4 and p10:
-        out.append({"name": "ResVLA success ≥ π0-style's at equal steps (final, default NFE 4 vs 10)",
-                    "value": r4["success"] - p10["success"],
-                    "text": f"{r4['success']:.3f} vs {p10['success']:.3f}", "ok": r4["success"] >= p10["success"]})
-    labels = list(curves)
+    for arm, what in (("pi0", "π0-style's"), ("pi0-matched", "π0-style's with ResVLA's parameters")):
+        other = row(arm, 10)
+        if r4 and other:
+            out.append({"name": f"ResVLA success ≥ {what} at equal steps (final, default NFE 4 vs 10)",
+                        "value": r4["success"] - other["success"],
+                        "text": f"{r4['success']:.3f} vs {other['success']:.3f}",
+                        "ok": r4["success"] >= other["success"]})
+    labels = [k for k in curves if k.startswith((ex.ARMS["resvla-paper"].label + ",", ex.ARMS["pi0"].label + ","))]
     if len(labels) == 2:
         a, b = (curves[k] for k in labels)
         shared = sorted({p["step"] for p in a} & {p["step"] for p in b})
@@ -161,14 +184,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=DEFAULTS["final_episodes"],
                         help=f"final evaluation episodes per task (default: {DEFAULTS['final_episodes']})")
     parser.add_argument("--workers", type=int, default=2,
-                        help="processes shared by the trainings and the evaluations: the two policies train "
+                        help="processes shared by the trainings and the evaluations: the policies train "
                              "side by side, each evaluation starts when a process is free (default: 2, one per core)")
+    parser.add_argument("--arms", default=None, metavar="A,B,...",
+                        help=f"policies to train and compare (default: {','.join(ARMS)}: ResVLA with the paper's and "
+                             "the release's settings, π0-style, and π0-style with ResVLA's parameter count)")
     parser.add_argument("--suite", default="mt10",
                         help="Meta-World suite or task list to learn (default: mt10; e.g. reach-v3 for a "
                              "quick look)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     tc.add_overrides_argument(
-        parser, "`resvla train` config overrides shared by both policies, in its names (resvla train --list-keys), "
+        parser, "`resvla train` config overrides shared by every policy, in its names (resvla train --list-keys), "
                 "e.g. policy.hidden=128 policy.expert_depth=4 optim.weight_decay=0 (network default: "
                 f"{' '.join(ex._flat('policy.', ex.CPU_POLICY))})")
 
@@ -191,7 +217,7 @@ def _plan(args, out: Path, progress: bool) -> ex.Study:
     print("\n[0/3] collect the demonstrations and measure a training step of each policy", flush=True)
     data = ex.collect_data(probe, ex.dataset_dir(out), args.workers, progress)
     step_s = calibrate(probe, data, args.workers, progress)
-    steps = fit_steps(step_s, args.minutes, args.workers, len(ARMS))
+    steps = fit_steps(step_s, args.minutes, args.workers, len(probe.arms))
     print(f"  → {steps} steps per policy fit a {args.minutes:g}-minute budget "
           f"(about {steps * max(step_s.values()) / 60:.1f} min of training)", flush=True)
     study = make_study(steps, args)
@@ -211,7 +237,8 @@ def run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     plan = f"budget {args.minutes:g} min" if args.minutes is not None else \
         f"{DEFAULT_STEPS if args.steps is None else args.steps} steps"
-    print(f"resvla quickstart → {out}  (ResVLA paper preset vs π0-style on {args.suite}, {plan})", flush=True)
+    arms = ", ".join(ex.ARMS[a].label for a in parse_arms(args.arms))
+    print(f"resvla quickstart → {out}  ({arms} on {args.suite}, {plan})", flush=True)
     study = _plan(args, out, progress)
     plan_s = time.perf_counter() - t0
     budget_s = args.minutes * 60 if args.minutes is not None else None

@@ -51,7 +51,8 @@ def test_minutes_fits_the_steps_to_the_machine_and_excludes_steps(tmp_path, monk
     monkeypatch.setattr(quickstart.ex, "collect_data", lambda study, root, *a: root)
     monkeypatch.setattr(quickstart, "calibrate", lambda *a: {"resvla-paper": 0.5, "pi0": 0.25})
     study = quickstart._plan(_args(tmp_path, minutes=20.0), tmp_path / "qs", progress=False)
-    assert study.steps == quickstart.fit_steps({"resvla-paper": 0.5, "pi0": 0.25}, 20.0, 2, 2)
+    # four arms on two workers: two rounds of training
+    assert study.steps == quickstart.fit_steps({"resvla-paper": 0.5, "pi0": 0.25}, 20.0, 2, len(quickstart.ARMS))
     with pytest.raises(UserError, match="not both"):
         quickstart.run(_args(tmp_path, minutes=20.0, steps=100))
 
@@ -64,14 +65,18 @@ def _row(arm, nfe, k, n=100, ms=None):
 
 def test_checks_measure_each_goal():
     rows = [_row("resvla-paper", 1, 80, ms=2.0), _row("resvla-paper", 4, 85, ms=5.0),
-            _row("pi0", 4, 70, ms=4.0), _row("pi0", 10, 90, ms=9.0)]
-    curves = {"ResVLA": [{"step": 100, "success": 0.5}, {"step": 200, "success": 0.7}],
-              "π0": [{"step": 100, "success": 0.4}, {"step": 200, "success": 0.8}]}
+            _row("pi0", 4, 70, ms=4.0), _row("pi0", 10, 90, ms=9.0), _row("pi0-matched", 10, 84, ms=12.0)]
+    curves = {"ResVLA (paper), NFE 4": [{"step": 100, "success": 0.5}, {"step": 200, "success": 0.7}],
+              "π0-style, NFE 10": [{"step": 100, "success": 0.4}, {"step": 200, "success": 0.8}],
+              # the matched arm's curve is not the one compared along training
+              "π0-style (params = ResVLA), NFE 10": [{"step": 100, "success": 0.0}, {"step": 200, "success": 0.0}]}
     got = {c["name"]: c for c in quickstart.checks(rows, curves)}
     keep = next(c for n, c in got.items() if n.startswith("ResVLA NFE 1"))
     assert keep["value"] == pytest.approx(80 / 85) and keep["ok"]
-    equal = next(c for n, c in got.items() if n.startswith("ResVLA success"))
+    equal = next(c for n, c in got.items() if n.startswith("ResVLA success ≥ π0-style's at"))
     assert equal["value"] == pytest.approx(-0.05) and not equal["ok"]
+    matched = next(c for n, c in got.items() if "ResVLA's parameters" in n)
+    assert matched["value"] == pytest.approx(0.01) and matched["ok"]
     along = next(c for n, c in got.items() if n.startswith("…"))
     assert along["value"] == 1 and not along["ok"]
     latency = next(c for n, c in got.items() if n.startswith("π0-style NFE-10"))
@@ -110,10 +115,22 @@ def test_quickstart_overrides_anywhere_among_the_options(tmp_path, monkeypatch):
 
 def test_calibration_times_the_real_training_loop(tmp_path):
     root = bench.build_dataset(tmp_path / "ds", episodes=4, length=40)
-    args = argparse.Namespace(suite="reach-v3", episodes_per_task=2, batch_size=8, eval_episodes=1, overrides=TINY)
+    args = argparse.Namespace(suite="reach-v3", episodes_per_task=2, batch_size=8, eval_episodes=1, overrides=TINY,
+                              arms="resvla-paper,pi0")
     study = quickstart.make_study(quickstart.MIN_STEPS, args)
     step_s = quickstart.calibrate(study, root, workers=2, progress=False)
-    assert set(step_s) == set(quickstart.ARMS) and all(0 < s < 60 for s in step_s.values())
+    assert set(step_s) == {"resvla-paper", "pi0"} and all(0 < s < 60 for s in step_s.values())
+
+
+def test_default_arms_compare_both_presets_and_a_capacity_matched_baseline(tmp_path):
+    study = quickstart.make_study(100, _args(tmp_path))
+    assert study.arms == ("resvla-paper", "resvla-release", "pi0", "pi0-matched")
+    assert study.nfes == {"resvla-paper": [1, 4], "resvla-release": [1, 4], "pi0": [1, 4, 10],
+                          "pi0-matched": [1, 4, 10]}
+    assert quickstart.make_study(100, _args(tmp_path, arms="pi0, resvla-paper")).arms == ("resvla-paper", "pi0")
+    for bad, match in [("pi0,dit", "unknown arm.*dit"), (",", "none given"), ("pi0-matched", "add resvla-paper")]:
+        with pytest.raises(UserError, match=match):
+            quickstart.parse_arms(bad)
 
 
 @pytest.mark.slow
@@ -123,12 +140,16 @@ def test_quickstart_command_end_to_end_and_resume(tmp_path, capsys):
             "--episodes-per-task", "2", "--eval-episodes", "1", "--no-progress", *TINY]
     assert cli.main(argv) == 0
     results = json.loads((out / "results.json").read_text())
-    assert [(r["arm"], r["nfe"]) for r in results["rows"]] == [("resvla-paper", 1), ("resvla-paper", 4),
-                                                                ("pi0", 1), ("pi0", 4), ("pi0", 10)]
+    assert [(r["arm"], r["nfe"]) for r in results["rows"]] == [
+        ("resvla-paper", 1), ("resvla-paper", 4), ("resvla-release", 1), ("resvla-release", 4),
+        ("pi0", 1), ("pi0", 4), ("pi0", 10), ("pi0-matched", 1), ("pi0-matched", 4), ("pi0-matched", 10)]
+    params = {r["arm"]: r["params"] for r in results["rows"]}
+    assert abs(params["pi0-matched"] - params["resvla-paper"]) <= 0.02 * params["resvla-paper"]
+    assert all(r["ms_per_step"] > 0 for r in results["rows"])
     assert set(results["plots"]) == {"success_vs_step", "nfe"}
     assert all((out / p).stat().st_size > 0 for p in results["plots"].values())
     assert {len(v) for v in results["curves"].values()} == {4}  # evaluations at steps 2, 4, 6, 8
-    assert len(results["checks"]) == 4
+    assert len(results["checks"]) == 5
     text = (out / "results.md").read_text()
     assert "## Goals" in text and "| π0-style | 10 |" in text
     assert cli.main(argv) == 0  # everything reused
