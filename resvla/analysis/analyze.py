@@ -137,10 +137,11 @@ def plots(results: dict, out: Path) -> list[str]:
         axes[1].plot(t, [x["grad_norm"] for x in rows], marker="o", label=name)
         axes[2].plot(t, [x["swap_change"] for x in rows], marker="o", label=name)
         axes[3].plot(t, [x["swap_change"] for x in r["collapse"]["all"]], marker="o", label=name)
-    for ax, title in zip(axes, ("flow loss", "‖∇ tokens loss‖", "rel. velocity change, instruction swapped",
-                                "rel. velocity change, observation swapped")):
+    # Two-line titles: the one-line ones overlapped their neighbours at this width.
+    for ax, title in zip(axes, ("flow loss", "‖∇ tokens loss‖", "rel. velocity change,\ninstruction swapped",
+                                "rel. velocity change,\nobservation swapped")):
         ax.set_xlabel("t (0: source)")
-        ax.set_title(title)
+        ax.set_title(title, fontsize=10)
     axes[0].legend(fontsize=7)
     fig.savefig(out / "collapse.png", dpi=110)
     files.append("collapse.png")
