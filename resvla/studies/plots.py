@@ -72,8 +72,9 @@ def nfe_figure(rows: Sequence[dict], path: str | Path | None = None,
     ax.grid(axis="y", alpha=0.3)
     handles = ax.get_legend_handles_labels()
     more = lat.get_legend_handles_labels()
-    fig.legend(handles[0] + more[0], handles[1] + more[1], loc="outside lower center", fontsize=8,
-               ncol=max(2, len(labels)))
+    # Two columns (legend fills column-first): successes left, latencies right; one column per policy
+    # overflowed the figure's width at four policies.
+    fig.legend(handles[0] + more[0], handles[1] + more[1], loc="outside lower center", fontsize=8, ncol=2)
     if path is not None:
         fig.savefig(path, dpi=120)
     return fig
