@@ -874,6 +874,9 @@ def read_dataset(root) -> StoredDataset:
     if not isinstance(info, dict):
         raise UserError(f"{info_path} must hold a JSON object, got {type(info).__name__}")
     version = info.get("codebase_version")
+    if version == "v2.1":
+        raise UserError(f"{root} is a LeRobot v2.1 dataset; convert it to {CODEBASE_VERSION} with "
+                        f"`resvla convert-v21 {root} --out NEW_DIR` and read that")
     if version != CODEBASE_VERSION:
         raise UserError(f"{root} is a LeRobot {version} dataset; only {CODEBASE_VERSION} is supported "
                         "(convert it with lerobot's convert_dataset_v21_to_v30)")
