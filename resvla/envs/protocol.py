@@ -9,6 +9,12 @@ the layout of `resvla.policy.batch` (numpy, unbatched):
   observation.images.<camera>  uint8 (H, W, 3)
   observation.state            float32 (S,)
   task                         the instruction text
+
+An env that renders may also skip it: with `skips_render = True` its `step(action, render=False)`
+returns the observation without its `observation.images.*` entries (state, task and the step's
+outcome unchanged: rendering never moves the simulator). A caller that will not read the next
+frame (the evaluator between two chunk plans) steps through `step_env`, which passes the flag to
+envs that take it and calls a plain `step(action)` on the rest.
 """
 
 from __future__ import annotations
@@ -100,7 +106,9 @@ class SimEnv(Protocol):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]: ...
 
-    def step(self, action) -> tuple[dict, float, bool, bool, dict]: ...
+    def step(self, action) -> tuple[dict, float, bool, bool, dict]:
+        """Optionally `step(action, render=True)`, where the env says `skips_render` (see `step_env`)."""
+        ...
 
     def expert_action(self) -> np.ndarray: ...
 
@@ -157,6 +165,20 @@ class Simulator(Protocol):
     def version(self) -> str:
         """Name and version, as recorded in datasets (e.g. "metaworld 3.1.1")."""
         ...
+
+
+def skips_render(env) -> bool:
+    """True when `env.step(action, render=False)` skips rendering this step's images (the envs that
+    render set `skips_render = True`; perturbation wrappers forward it; any other env: False)."""
+    return getattr(env, "skips_render", False) is True
+
+
+def step_env(env, action, render: bool = True) -> tuple[dict, float, bool, bool, dict]:
+    """`env.step(action)`; with `render=False`, an env that `skips_render` leaves this step's images
+    out of the observation (the caller will not read them). Envs without the flag render as always."""
+    if not render and skips_render(env):
+        return env.step(action, render=False)
+    return env.step(action)
 
 
 def common_max_episode_steps(simulator: Simulator, tasks: Sequence[str], settings: EnvSettings) -> int | None:

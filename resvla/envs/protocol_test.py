@@ -90,3 +90,16 @@ def test_make_env_takes_settings_or_the_old_keywords():
         make_env("reach-v3", EnvSettings(), camera=None)
     with pytest.raises(UserError, match="one camera"):
         make_env("reach-v3", EnvSettings(cameras=("corner", "corner2")))
+
+
+def test_step_env_renders_as_always_where_an_env_cannot_skip():
+    import gymnasium as gym
+
+    from resvla.envs.protocol import skips_render, step_env
+
+    env = gym.make("CartPole-v1")  # a plain gymnasium env: no `skips_render`, a one-argument step
+    env.reset(seed=0)
+    assert not skips_render(env)
+    obs, reward, terminated, truncated, info = step_env(env, 0, render=False)
+    assert obs.shape == (4,) and reward == 1.0
+    env.close()

@@ -25,6 +25,12 @@ class ActionChunkBroker:
     def needs_chunk(self, row: Hashable) -> bool:
         return not self._queues.get(row)
 
+    def reads_next_observation(self, row: Hashable) -> bool:
+        """Whether the next `act` for `row` plans a chunk, i.e. the policy reads the observation `row`'s
+        env returns next (its queued chunk ends with the action just taken, or nothing is queued). The
+        evaluator lets the env skip rendering the frames in between."""
+        return self.needs_chunk(row)
+
     def act(self, rows: Sequence[Hashable], plan: Callable[[list], Sequence]) -> list:
         """One action per row in `rows`. `plan(need)` gets the rows whose queue is empty (in the
         order of `rows`) and returns one chunk per row, (len(need), ≥ n_action_steps, D)."""

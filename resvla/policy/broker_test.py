@@ -48,3 +48,16 @@ def test_act_batch_starts_afresh_when_the_batch_size_changes():
     assert plan.calls == [[0, 1]]  # the second step comes from the queue
     a = broker.act_batch(3, plan)  # another batch of environments
     assert plan.calls[-1] == [0, 1, 2] and a[0][0] == 200
+
+
+def test_reads_next_observation_at_the_end_of_each_chunk():
+    broker, plan = ActionChunkBroker(3), Planner()
+    assert broker.reads_next_observation(0)  # nothing queued: the first act plans from the reset frame
+    reads = []
+    for _ in range(7):
+        broker.act([0], plan)
+        reads.append(broker.reads_next_observation(0))
+    assert reads == [False, False, True] * 2 + [False]  # the observation after a chunk's last action
+    assert len(plan.calls) == 3
+    broker.reset(0)
+    assert broker.reads_next_observation(0)  # a new episode plans afresh

@@ -53,6 +53,7 @@ def check_settings(settings: EnvSettings) -> None:
 
 class AlohaEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
+    skips_render = True  # step(action, render=False): no images this step (resvla.envs.protocol.step_env)
 
     def __init__(self, task: str, settings: EnvSettings | None = None):
         if not tasks.owns(task):
@@ -100,7 +101,8 @@ class AlohaEnv(gym.Env):
         self._t = 0
         return self._observation(), {"seed": self._seed, "success": False}
 
-    def step(self, action):
+    def step(self, action, render: bool = True):
+        """Gymnasium's step; `render=False` leaves the cameras' images out of the observation."""
         if self._qpos is None:
             raise RuntimeError("call reset() before step()")
         action = np.asarray(action, dtype=np.float64).reshape(ACTION_DIM)
@@ -108,13 +110,13 @@ class AlohaEnv(gym.Env):
             ts = self._env.step(action)
         except Exception as err:  # dm_control's PhysicsError: a diverged simulation ends the episode
             self._t += 1
-            return self._observation(), 0.0, False, True, {"success": False, "physics_error": str(err)}
+            return self._observation(render), 0.0, False, True, {"success": False, "physics_error": str(err)}
         self._qpos = ts.observation["qpos"]
         self._t += 1
         reward = float(ts.reward)
         success = reward >= sim.MAX_REWARD
         truncated = self._t >= self.max_episode_steps and not success
-        return self._observation(), reward, success, truncated, {"success": success}
+        return self._observation(render), reward, success, truncated, {"success": success}
 
     def render(self) -> np.ndarray:
         return self._render(self.cameras[0] if self.cameras else "top")
@@ -168,8 +170,8 @@ class AlohaEnv(gym.Env):
         self._renderer.update_scene(self._env.physics.data.ptr, camera=camera)
         return self._renderer.render().copy()
 
-    def _observation(self) -> dict:
+    def _observation(self, render: bool = True) -> dict:
         obs = {STATE: np.asarray(self._qpos, dtype=np.float32), "task": self._instruction}
-        for cam in self.cameras:
+        for cam in self.cameras if render else ():
             obs[IMAGE_PREFIX + cam] = self._render(cam)
         return obs

@@ -106,3 +106,24 @@ def test_simulator_protocol_and_errors():
         SIMULATOR.make_env("aloha-insertion", EnvSettings(state="full"))
     with pytest.raises(UserError):
         AlohaEnv("aloha-nope")
+
+
+def test_unrendered_steps_leave_the_images_out_and_the_episode_unchanged():
+    from resvla.envs.protocol import skips_render, step_env
+
+    def episode(every: bool):
+        env = AlohaEnv("aloha-transfer-cube", EnvSettings(cameras=("top",), image_size=32))
+        assert skips_render(env)
+        env.reset(seed=1)
+        states = []
+        for t in range(6):
+            obs, reward, terminated, _, _ = step_env(env, env.expert_action(), every or t % 3 == 2)
+            states.append((obs["observation.state"].tobytes(), reward, terminated))
+            assert ("observation.images.top" in obs) == (every or t % 3 == 2)
+        env.close()
+        return states, obs["observation.images.top"]
+
+    states, frame = episode(every=False)
+    states_all, frame_all = episode(every=True)
+    assert states == states_all
+    np.testing.assert_array_equal(frame, frame_all)

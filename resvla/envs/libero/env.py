@@ -85,6 +85,7 @@ class LiberoEnv(gym.Env):
     """One LIBERO task. See the module docstring for how `reset(seed=...)` picks the scene."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
+    skips_render = True  # step(action, render=False): no images this step (resvla.envs.protocol.step_env)
 
     def __init__(
         self,
@@ -184,7 +185,8 @@ class LiberoEnv(gym.Env):
         info = {"seed": int(seed), "init_state": init_index, "success": bool(env.check_success())}
         return self._observation(), info
 
-    def step(self, action):
+    def step(self, action, render: bool = True):
+        """Gymnasium's step; `render=False` leaves the cameras' images out of the observation."""
         if self._raw is None:
             raise RuntimeError("call reset() before step()")
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
@@ -195,7 +197,7 @@ class LiberoEnv(gym.Env):
         info = dict(info)
         info["success"] = success
         truncated = self._t >= self.max_episode_steps and not success
-        return self._observation(), float(reward), success, truncated, info
+        return self._observation(render), float(reward), success, truncated, info
 
     def render(self) -> np.ndarray:
         return self.render_camera(self.cameras[0] if self.cameras else "agent")
@@ -283,8 +285,8 @@ class LiberoEnv(gym.Env):
         parts = [state] + [np.asarray(raw[f"{o}_{k}"]) for o in self._object_names for k in ("pos", "quat")]
         return np.concatenate(parts).astype(np.float32)
 
-    def _observation(self) -> dict:
+    def _observation(self, render: bool = True) -> dict:
         obs = {"observation.state": self._state(), "task": self.task.instruction}
-        for c in self.cameras:
+        for c in self.cameras if render else ():
             obs[CAMERAS[c][1]] = self.render_camera(c)
         return obs

@@ -121,3 +121,34 @@ def test_bad_settings_are_user_errors():
         LiberoEnv("libero_spatial/0", observation="pixels")
     with pytest.raises(UserError, match="unknown LIBERO suite"):
         LiberoEnv("libero_nope/0")
+
+
+def test_unrendered_steps_leave_the_images_out_and_the_episode_unchanged(cam_env):
+    """step(render=False) (also through the simulator's SeededScenes wrapper) skips both cameras; the
+    states, success and the next rendered frames are those of rendering every step."""
+    from resvla.envs import EnvSettings, make_env
+    from resvla.envs.protocol import skips_render, step_env
+
+    def episode(env, every: bool):
+        env.reset(seed=3)
+        states = []
+        for t in range(3):
+            obs, _, terminated, _, _ = step_env(env, WAIT_ACTION, every or t == 2)
+            states.append((obs["observation.state"].tobytes(), terminated))
+            assert ("observation.images.image" in obs) == (every or t == 2)
+        return states, obs
+
+    states, last = episode(cam_env, every=False)
+    states_all, last_all = episode(cam_env, every=True)
+    assert states == states_all
+    for k in ("observation.images.image", "observation.images.wrist_image"):
+        np.testing.assert_array_equal(last[k], last_all[k])
+    wrapped = make_env("libero_spatial/0", EnvSettings(cameras=("agent",), image_size=32))
+    try:
+        assert skips_render(wrapped)
+        wrapped.reset(seed=0)
+        obs, *_ = step_env(wrapped, WAIT_ACTION, render=False)
+        assert set(obs) == {"observation.state", "task"}
+        assert "observation.images.image" in step_env(wrapped, WAIT_ACTION)[0]
+    finally:
+        wrapped.close()

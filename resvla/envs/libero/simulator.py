@@ -58,6 +58,11 @@ class SeededScenes(gym.Wrapper):
         info["seed"] = int(seed)
         return obs, info
 
+    skips_render = True  # LiberoEnv's step(action, render=False), passed through
+
+    def step(self, action, render: bool = True):
+        return self.env.step(action) if render else self.env.step(action, render=False)
+
     def expert_action(self):
         return self.env.unwrapped.expert_action()
 

@@ -9,6 +9,10 @@ reproducible. Observations are numpy (see `resvla.policy.batch`):
                                or the full 39-d Meta-World state (state "full")
   task                         the instruction text
 
+`step(action, render=False)` leaves the image out of that step's observation (`skips_render`, see
+`resvla.envs.protocol.step_env`): a frame costs ~11 ms at 96 px, the physics step 0.5 ms, and an
+evaluated policy reads one frame per chunk. `frames_rendered()` counts this process's frames.
+
 `terminated` is True on the first successful step (evaluation counts a success and
 stops; demonstrations end there too); `truncated` after `max_episode_steps`.
 """
@@ -46,6 +50,12 @@ STATE_DIM = {"proprio": 4, "full": 39}  # by EnvSettings.state
 # after EGL is torn down and print errors. Registered after the first context exists, so
 # that it runs before mujoco.egl's own exit handler (atexit runs last-registered first).
 _OPEN: weakref.WeakSet = weakref.WeakSet()
+_FRAMES = [0]  # frames rendered in this process (every env together)
+
+
+def frames_rendered() -> int:
+    """Camera frames the Meta-World envs of this process have rendered so far (measurements, tests)."""
+    return _FRAMES[0]
 
 
 def _close_open_envs() -> None:
@@ -122,6 +132,7 @@ def check_settings(settings: EnvSettings) -> None:
 
 class MetaWorldEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
+    skips_render = True  # step(action, render=False): no image this step (resvla.envs.protocol.step_env)
 
     def __init__(self, task: str, settings: EnvSettings | None = None, scene: Scene | None = None):
         settings = EnvSettings(cameras=("corner2",)) if settings is None else settings
@@ -195,7 +206,8 @@ class MetaWorldEnv(gym.Env):
         self._t = 0
         return self._observation(), {"seed": int(seed), "success": False}
 
-    def step(self, action):
+    def step(self, action, render: bool = True):
+        """Gymnasium's step; `render=False` leaves the camera's image out of the observation."""
         if self._raw_obs is None:
             raise RuntimeError("call reset() before step()")
         action = np.clip(np.asarray(action, dtype=np.float32).reshape(4), -1.0, 1.0)
@@ -206,7 +218,7 @@ class MetaWorldEnv(gym.Env):
         info["success"] = bool(info["success"])
         terminated = info["success"]
         truncated = self._t >= self.max_episode_steps and not terminated
-        return self._observation(), float(reward), terminated, truncated, info
+        return self._observation(render), float(reward), terminated, truncated, info
 
     def render(self) -> np.ndarray:
         return self._render(self.camera or "corner2")
@@ -280,13 +292,14 @@ class MetaWorldEnv(gym.Env):
                 atexit.register(_close_open_envs)
             _OPEN.add(self)
         self._renderer.update_scene(self._env.data, camera=camera)
+        _FRAMES[0] += 1
         img = self._renderer.render()
         if camera in UPSIDE_DOWN:
             img = img[::-1, ::-1]
         return np.ascontiguousarray(img)
 
-    def _observation(self) -> dict:
+    def _observation(self, render: bool = True) -> dict:
         obs = {STATE: self._state(), "task": self._instruction}
-        if self.camera is not None:
+        if render and self.camera is not None:
             obs[IMAGE_PREFIX + self.camera] = self._render(self.camera)
         return obs

@@ -119,3 +119,33 @@ def test_paraphrases_come_from_the_seed():
     assert len(set(texts)) >= 3
     canonical = make_env("push-v3", camera=None)
     assert {canonical.reset(seed=s)[0]["task"] for s in range(4)} == {"push the puck to the goal"}
+
+
+def test_unrendered_steps_leave_the_episode_unchanged():
+    """step(render=False) leaves the image out and nothing else: the same states, rewards and success, and
+    the frames that are rendered are those of rendering every step."""
+    from resvla.envs.metaworld.env import frames_rendered
+    from resvla.envs.protocol import skips_render, step_env
+
+    def episode(every: bool):
+        env = make_env("reach-v3", image_size=32)
+        assert skips_render(env)
+        obs, _ = env.reset(seed=5)
+        frames, outcomes, before = [obs["observation.images.corner2"]], [], frames_rendered()
+        for t in range(env.max_episode_steps):
+            render = every or t % 5 == 4
+            obs, reward, terminated, truncated, info = step_env(env, env.expert_action(), render)
+            outcomes.append((obs["observation.state"].tobytes(), reward, terminated, info["success"]))
+            assert ("observation.images.corner2" in obs) == render
+            if t % 5 == 4:
+                frames.append(obs["observation.images.corner2"])
+            if terminated or truncated:
+                break
+        env.close()
+        return frames, outcomes, frames_rendered() - before
+
+    frames, outcomes, renders = episode(every=False)
+    frames_all, outcomes_all, renders_all = episode(every=True)
+    assert outcomes == outcomes_all and outcomes[-1][3]  # the expert succeeds, at the same step
+    assert len(frames) > 3 and all((a == b).all() for a, b in zip(frames, frames_all, strict=True))
+    assert renders_all == len(outcomes) and renders == len(outcomes) // 5

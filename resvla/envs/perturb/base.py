@@ -25,6 +25,11 @@ class Perturbation(gym.Wrapper):
       before_reset()                    restore what the last episode changed (model edits)
       on_reset(obs, info, rng) -> obs   perturb the new episode (the sim, then a fresh observation)
       on_step(obs) -> obs               perturb each later observation (image noise, the instruction)
+      on_unrendered_step(obs) -> obs    the same for a step the env did not render (default: on_step;
+                                        an axis drawing per frame still draws: the stream stays the same)
+
+    `step(action, render=False)` passes the flag to the env inside (the stack `skips_render` when the
+    innermost env does: forwarded like any attribute; see `resvla.envs.protocol.step_env`).
     """
 
     axis: str = ""
@@ -60,10 +65,13 @@ class Perturbation(gym.Wrapper):
         info[INFO_KEY] = {**info.get(INFO_KEY, {}), self.axis: {"severity": self.severity, **self.drawn}}
         return obs, info
 
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
+    def step(self, action, render: bool = True):
+        if render:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+        else:
+            obs, reward, terminated, truncated, info = self.env.step(action, render=False)
         if self.severity:
-            obs = self.on_step(obs)
+            obs = self.on_step(obs) if render else self.on_unrendered_step(obs)
         return obs, reward, terminated, truncated, info
 
     def before_reset(self) -> None:
@@ -79,6 +87,9 @@ class Perturbation(gym.Wrapper):
 
     def on_step(self, obs: dict) -> dict:
         return obs
+
+    def on_unrendered_step(self, obs: dict) -> dict:
+        return self.on_step(obs)
 
 
 def undo(wrapper) -> None:

@@ -10,6 +10,9 @@ Per episode one kind is drawn (or fixed with `kind=`); severity s (0–10), leng
             (a field fixed per episode), blurred again
   fog       blended towards a smooth bright haze field, weight 0.05·s (s = 10: half haze)
 Every `observation.images.*` entry is degraded, at reset and at every step; nothing else changes.
+A step the env does not render (`step(action, render=False)`) still draws what its frames would
+have drawn (the Gaussian noise, < 1 ms at 96 px), so every rendered frame gets the noise it
+gets when every step renders: an episode is the same whichever frames are skipped.
 """
 
 from __future__ import annotations
@@ -69,6 +72,12 @@ class Degrader:
             self.cache[(h, w)] = d
         return self.cache[(h, w)]
 
+    def skip(self, shape: tuple[int, ...]) -> None:
+        """Consume the random draws a frame of `shape` takes, without a frame (one the env did not render)."""
+        self._for(*shape[:2])
+        if self.kind == "gaussian":
+            self.rng.normal(0.0, 0.015 * self.severity, shape)
+
     def __call__(self, img: np.ndarray) -> np.ndarray:
         h, w = img.shape[:2]
         s, d = self.severity, self._for(h, w)
@@ -106,6 +115,7 @@ class SensorNoisePerturbation(Perturbation):
             raise ValueError(f"unknown sensor noise {kind!r}; kinds: {', '.join(KINDS)}")
         self.kind = kind
         self.degrade: Degrader | None = None
+        self.frames: list[tuple[str, tuple[int, ...]]] = []  # (key, shape) of the images, as at reset
 
     def _apply(self, obs: dict) -> dict:
         out = dict(obs)
@@ -118,7 +128,17 @@ class SensorNoisePerturbation(Perturbation):
         kind = self.kind or KINDS[int(rng.integers(len(KINDS)))]
         self.degrade = Degrader(kind, self.severity, rng)
         self.drawn = {"kind": kind}
+        self.frames = [(k, np.shape(v)) for k, v in obs.items() if k.startswith(IMAGE_PREFIX)]
         return self._apply(obs)
 
     def on_step(self, obs):
         return self._apply(obs)
+
+    def on_unrendered_step(self, obs):
+        out = dict(obs)
+        for k, shape in self.frames:  # in the order `_apply` degrades them
+            if k in obs:  # rendered after all (an env inside that renders every step)
+                out[k] = self.degrade(obs[k])
+            else:
+                self.degrade.skip(shape)
+        return out

@@ -32,3 +32,48 @@ def test_each_kind_degrades_more_with_severity_and_is_seeded(kind):
     if kind == "fog":  # haze: less contrast, brighter
         out = Degrader(kind, 10, np.random.default_rng(3))(img).astype(float)
         assert out.std() < img.std() and out.mean() > img.mean()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_skipped_frame_draws_what_a_degraded_one_draws(kind):
+    img = _scene()
+    every, skipping = Degrader(kind, 5, np.random.default_rng(3)), Degrader(kind, 5, np.random.default_rng(3))
+    seen = [every(img) for _ in range(3)]
+    first = skipping(img)
+    skipping.skip(img.shape)
+    np.testing.assert_array_equal(first, seen[0])
+    np.testing.assert_array_equal(skipping(img), seen[2])
+
+
+def test_unrendered_steps_keep_the_noise_of_every_rendered_frame():
+    """On the real simulator, behind the camera axis: rendering every 4th step gives those frames exactly
+    as rendering every step does (Gaussian noise is fresh per frame: a skipped step still draws it)."""
+    from resvla.envs import EnvSettings, make_env
+    from resvla.envs.metaworld.env import frames_rendered
+    from resvla.envs.perturb.adapters import adapter_for
+    from resvla.envs.perturb.sensor_noise import SensorNoisePerturbation
+    from resvla.envs.protocol import skips_render, step_env
+
+    key = "observation.images.corner2"
+
+    def episode(every: bool):
+        env = make_env("reach-v3", EnvSettings(cameras=("corner2",), image_size=32, perturb="camera=2"))
+        env = SensorNoisePerturbation(env, 5, adapter_for(env, "metaworld"), kind="gaussian")
+        assert skips_render(env)
+        obs, _ = env.reset(seed=3)
+        frames, states, before = [obs[key]], [], frames_rendered()
+        actions = np.random.default_rng(0).uniform(-1, 1, (12, 4))
+        for t, action in enumerate(actions):
+            obs, *_ = step_env(env, action, every or t % 4 == 3)
+            states.append(obs["observation.state"])
+            assert (key in obs) == (every or t % 4 == 3)
+            if t % 4 == 3:
+                frames.append(obs[key])
+        env.close()
+        return frames, np.stack(states), frames_rendered() - before
+
+    frames, states, renders = episode(every=False)
+    frames_all, states_all, renders_all = episode(every=True)
+    np.testing.assert_array_equal(states, states_all)
+    assert len(frames) == 4 and all((a == b).all() for a, b in zip(frames, frames_all, strict=True))
+    assert (renders, renders_all) == (3, 12)
