@@ -212,12 +212,17 @@ def _ratios(rows: list[dict], key: str, group: tuple[str, ...], base: str) -> No
 def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, overrides: list[str] = (),
               nfes: list[int] = (1, 2, 4, 10), batches: list[int] = (1, 32), repeats: int = 20, warmup: int = 10,
               train_batch: int = 64, train_window: int = 10, train_windows: int = 3, num_workers: int = 0,
-              threads: int = 1, image_size: int = 0, arms=ARMS, progress: bool = True) -> dict:
+              threads: int = 1, image_size: int = 0, arms=ARMS, progress: bool = True,
+              compile: bool = False) -> dict:
     """Every measurement, as one JSON-ready dict. The arms are interleaved call by call (latency) and
     step by step (training); the matmul peak is sampled between rounds of the training steps.
     `train_window × train_windows` timed training steps per arm follow `train_window` warm-up steps;
     `num_workers` is kept for the record (the steps run on one pre-collated batch; data loading is
-    timed on its own)."""
+    timed on its own). With `compile`, every flow arm also runs as `NAME+compiled` (a copy with
+    `Policy.compile_inference()`, policy/compiled.py), interleaved with the eager arms in the latency
+    rounds; training is eager only (the compiled path is inference only)."""
+    import copy
+
     from resvla.train.trainer import make_adamw
 
     torch.set_num_threads(threads)
@@ -239,32 +244,38 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
                         "frames": len(dataset), "cameras": dataset.image_keys,
                         "state_dim": int(dataset.states.shape[1]) if dataset.states is not None else 0},
             "policy_overrides": overrides, "repeats": repeats, "warmup": warmup,
-            "latency": [], "train": [], "interleaved": True,
+            "latency": [], "train": [], "interleaved": True, "compile": bool(compile),
         }
         names = [arm_name(*arm) for arm in arms]
         policies = {arm_name(*arm): make_policy(*arm[:2], dataset, overrides, *arm[2:]) for arm in arms}
         result["params"] = {n: sum(p.numel() for p in pol.parameters()) for n, pol in policies.items()}
         result["trainable_params"] = {n: sum(p.numel() for p in pol.parameters() if p.requires_grad)
                                       for n, pol in policies.items()}
+        timed = dict(policies)
+        if compile:
+            for n, pol in policies.items():
+                timed[f"{n}+compiled"] = copy.deepcopy(pol).compile_inference()
         cases = [(nfe, b) for nfe in nfes for b in batches]
         bar = tqdm(total=len(cases) + 1, desc="bench", unit="job", disable=None if progress else True, dynamic_ncols=True)
         gen = torch.Generator().manual_seed(0)
         for nfe, b in cases:
             bar.set_postfix(now=f"latency nfe {nfe} batch {b}")
             batch = first_batch(dataset, b)
-            todo = {n: pol for n, pol in policies.items() if pol.variant.flow or nfe == nfes[0]}
+            todo = {n: pol for n, pol in timed.items() if pol.variant.flow or nfe == nfes[0]}
             with torch.inference_mode():
                 calls = {n: (lambda pol=pol, batch=batch, nfe=nfe: pol.sample(batch, nfe=nfe, generator=gen))
                          for n, pol in todo.items()}
                 times = interleaved(calls, repeats, warmup)
-                flops = {n: count_flops(fn) for n, fn in calls.items()}
+                # a traced graph runs outside Python's dispatch, where FlopCounterMode counts: the eager arm's
+                flops = {n: count_flops(fn) for n, fn in calls.items() if not timed[n].inference_compiled}
+                flops.update({n: flops[n.removesuffix("+compiled")] for n in calls if n not in flops})
             for n, ts in times.items():
                 med = statistics.median(ts) * 1000
-                flow_ = policies[n].variant.flow
+                flow_ = timed[n].variant.flow
                 result["latency"].append({
-                    "policy": n, "variant": policies[n].config.variant, "nfe": nfe if flow_ else None, "batch": b,
+                    "policy": n, "variant": timed[n].config.variant, "nfe": nfe if flow_ else None, "batch": b,
                     "ms_median": med, "ms_p90": float(np.quantile(ts, 0.9)) * 1000, "ms_per_chunk": med / b,
-                    "repeats": repeats, "flops": flops[n]})
+                    "repeats": repeats, "flops": flops[n], "compiled": timed[n].inference_compiled})
             bar.update(1)
         _ratios(result["latency"], "ms_median", ("batch", "nfe"), names[-2] if len(names) > 1 else names[0])
 
@@ -397,6 +408,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="data-loader worker processes in the training step (default: 0)")
     tc.add_overrides_argument(parser, "policy config overrides for every variant, in resvla train's names "
                                       "(resvla train --list-keys), e.g. policy.hidden=64 policy.expert_depth=3")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time every arm's compiled inference path (Policy.compile_inference: traced, "
+                             "frozen graphs) as NAME+compiled, interleaved with the eager arms (latency only)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -410,7 +424,7 @@ def run(args: argparse.Namespace) -> int:
                        train_window=window, train_windows=max(1, -(-args.train_steps // window)),
                        num_workers=args.num_workers, threads=args.threads, image_size=args.image_size,
                        arms=with_single_stack(ARMS, args.single_stack),
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, compile=args.compile)
     text = markdown(result)
     print(text)
     if args.json:

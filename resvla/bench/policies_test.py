@@ -73,3 +73,20 @@ def test_more_integration_steps_take_longer(tmp_path):
     rows = bench.latency_rows(policy, "pi0", ds, [1, 8], [1], repeats=7, warmup=2)
     ms = {r["nfe"]: r["ms_median"] for r in rows}
     assert ms[8] > 2 * ms[1]
+
+
+def test_compile_adds_interleaved_compiled_arms_for_latency_only(tmp_path):
+    result = bench.run_bench(nfes=[1, 2], batches=[1], repeats=2, warmup=1, train_batch=4, train_window=2,
+                             train_windows=1, overrides=TINY, arms=(("resvla", "paper"), ("pi0", "default")),
+                             progress=False, compile=True, work=tmp_path)
+    assert result["compile"] is True
+    names = {r["policy"] for r in result["latency"]}
+    assert names == {"resvla-paper", "pi0", "resvla-paper+compiled", "pi0+compiled"}
+    for r in result["latency"]:
+        assert r["compiled"] == r["policy"].endswith("+compiled") and r["ms_median"] > 0
+        if r["compiled"]:  # FLOPs of the same call, counted on the eager arm
+            twin = next(x for x in result["latency"] if x["policy"] == r["policy"].removesuffix("+compiled")
+                        and (x["nfe"], x["batch"]) == (r["nfe"], r["batch"]))
+            assert r["flops"] == twin["flops"] > 0
+    assert [r["policy"] for r in result["train"]] == ["resvla-paper", "pi0"]
+    assert "| resvla-paper+compiled |" in bench.markdown(result)

@@ -16,6 +16,12 @@ different times. Each finished episode is appended as one JSON line to
 `OUT/episodes.jsonl` and flushed; a rerun with the same `--out` skips what is there, so
 an interrupted evaluation resumes where it stopped. `OUT/summary.{md,json}` hold the result.
 
+Frames are rendered only where they are read: an env step whose observation no policy call and no
+video will see is taken with `render=False` (`resvla.envs.protocol.step_env`; the broker says when
+the next observation is read, at the end of each queued chunk), which leaves the episodes as they
+are and makes an image policy's evaluation 2–3× faster (MT10, docs/speed.md). The env variable
+RESVLA_RENDER_EVERY_STEP=1 renders every step again (a check that it changes nothing).
+
 Torch is imported only where a learned policy acts (`_ChunkController`, `resolve_policy`):
 the scripted expert's spawned workers never import it (1.5 s each, `python -X importtime`).
 """
@@ -50,7 +56,7 @@ from resvla.common.processes import die_with_parent
 from resvla.config import ConfigError, from_dict
 from resvla.envs import EnvSettings, episode_seed, get_suite, make_env, simulator_for
 from resvla.envs.perturb.language import load_instructions
-from resvla.envs.protocol import IMAGE_PREFIX, common_max_episode_steps
+from resvla.envs.protocol import IMAGE_PREFIX, common_max_episode_steps, step_env
 from resvla.errors import UserError
 from resvla.eval.metrics import rate_summary
 from resvla.policy.lookup import CONFIG_FILE, WEIGHTS_FILE, resolve_policy_dir
@@ -60,6 +66,11 @@ EPISODES_FILE = "episodes.jsonl"
 # A record's settings: a rerun into the same directory must match them, or the
 # file would mix two evaluations.
 SETTING_KEYS = ("policy", "nfe", "camera", "paraphrase", "max_steps", "perturb")
+RENDER_EVERY_STEP = "RESVLA_RENDER_EVERY_STEP"  # "1": render every step's frames (debugging; same episodes)
+
+
+def _render_every_step() -> bool:
+    return os.environ.get(RENDER_EVERY_STEP, "").strip() not in ("", "0")
 
 
 @dataclass(frozen=True)
@@ -86,6 +97,7 @@ class WorkerSpec:
     token: str | None = None
     noise_seed: int = 0  # mixed into every episode's flow-noise seed (the same in every worker)
     allow_backbone: bool = False  # Policy.from_pretrained's allow_backbone
+    compile: bool = False  # Policy.compile_inference() on every loaded copy (docs/speed.md)
     served_config: Any = None  # policy_in="main": the PolicyConfig of the policy the main process runs
 
 
@@ -106,6 +118,9 @@ class _Slot:
 class _ExpertController:
     def start(self, row: int) -> None:
         pass
+
+    def reads_next(self, s: _Slot) -> bool:
+        return False  # the expert reads the simulator's state, never a frame
 
     def act(self, slots: list[_Slot]):
         actions = []
@@ -153,6 +168,10 @@ class _ChunkController:
         else:
             raise UserError(f"the policy reads {keys}; the env gives {sorted(images)}")
         return out
+
+    def reads_next(self, s: _Slot) -> bool:
+        """Whether the policy reads the observation `s`'s env returns next (its chunk ran out)."""
+        return self.broker.reads_next_observation(s.row)
 
     def start(self, row: int) -> None:
         self.broker.reset(row)  # a new episode in this slot: nothing queued from the last one
@@ -236,7 +255,8 @@ def _load_policy(spec: WorkerSpec):
     from resvla.policy.policy import Policy
 
     _LOADS[0] += 1
-    return Policy.from_pretrained(spec.policy_dir, map_location=spec.device, allow_backbone=spec.allow_backbone or None)
+    policy = Policy.from_pretrained(spec.policy_dir, map_location=spec.device, allow_backbone=spec.allow_backbone or None)
+    return policy.compile_inference() if spec.compile else policy
 
 
 def _make_controller(spec: WorkerSpec, policy=None):
@@ -333,6 +353,7 @@ def run_episodes(spec: WorkerSpec, next_episode: Callable[[], Episode | None], r
     """Run episodes until `next_episode` returns None, `envs_per_worker` at a time in
     lock-step, and `report` each one's record as it finishes."""
     controller = _make_controller(spec, policy)
+    every_frame = _render_every_step()
     pool = _EnvPool(spec)
     slots: list[_Slot | None] = [None] * spec.envs_per_worker
     exhausted = False
@@ -354,7 +375,9 @@ def run_episodes(spec: WorkerSpec, next_episode: Callable[[], Episode | None], r
             if not active or should_stop():
                 return
             for s, action in zip(active, controller.act(active)):
-                s.obs, reward, terminated, truncated, info = s.env.step(action)
+                # Render only the frames a policy call or a video reads (the reset frame always is).
+                render = every_frame or s.frames is not None or controller.reads_next(s)
+                s.obs, reward, terminated, truncated, info = step_env(s.env, action, render)
                 s.steps += 1
                 s.ret += float(reward)
                 s.success = s.success or bool(info.get("success", False))
@@ -622,7 +645,7 @@ def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe:
              progress: bool = True, camera: str | None = None, paraphrase: bool = False,
              envs_per_worker: int = 4, device: str = "cpu", max_episode_steps: int | None = None,
              token: str | None = None, perturb: str | None = None, perturb_instructions: str | None = None,
-             allow_backbone: bool = False, policy_in: str = "auto") -> dict:
+             allow_backbone: bool = False, policy_in: str = "auto", compile: bool = False) -> dict:
     """Evaluate `policy` closed-loop: a checkpoint (or run) directory, "expert", a `Policy`
     object, or the ws://HOST:PORT address of a `resvla serve` server (with `token`).
 
@@ -670,6 +693,7 @@ def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe:
             video_dir=str(out / "videos") if out and videos else None, videos=videos, device=device,
             server=resolved.server, token=token, allow_backbone=allow_backbone or resolved.allow_backbone,
             served_config=resolved.config if policy_in == "main" and resolved.server is None else None,
+            compile=compile,
         )
         settings = {"policy": spec.policy_id, "nfe": spec.nfe, "camera": spec.policy_camera,
                     "paraphrase": env.paraphrase, "max_steps": env.max_episode_steps, "perturb": env.perturb or None}
@@ -850,6 +874,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=None,
                         help="episode step limit (default: the simulator's, 300 for Meta-World); an episode ends at its "
                              "first success")
+    parser.add_argument("--compile", action="store_true",
+                        help="run the policy's inference as traced, frozen graphs (Policy.compile_inference, "
+                             "docs/speed.md); the same episodes within float tolerance. Off by default")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -879,7 +906,7 @@ def run(args: argparse.Namespace) -> int:
         paraphrase=args.paraphrase, envs_per_worker=args.envs_per_worker, device=args.device,
         max_episode_steps=args.max_steps, token=args.token, perturb=args.perturb,
         perturb_instructions=args.instructions, allow_backbone=args.allow_backbone,
-        policy_in=getattr(args, "policy_in", "auto"),
+        policy_in=getattr(args, "policy_in", "auto"), compile=getattr(args, "compile", False),
     )
     print(summary_markdown(summary))
     print(f"results: {out / 'summary.md'}  ·  {out / EPISODES_FILE}", file=sys.stderr)

@@ -110,16 +110,20 @@ class FlowExpert(nn.Module):
 
     def step(self, x_t: torch.Tensor, t: torch.Tensor, ctx: ExpertContext) -> torch.Tensor:
         """One velocity evaluation: x_t (B, T, D), t (B,) → (B, T, D)."""
+        return self.velocity_from(x_t, ctx.kv, ctx.bias, ctx.prefix, self._grid_lookup(t, ctx), t)
+
+    def velocity_from(self, x_t: torch.Tensor, kv, bias, prefix, mods=None, t=None) -> torch.Tensor:
+        """`step` from its pieces (an `ExpertContext`'s kv, bias and prefix; the per-block modulation
+        `mods`, or None to compute it from t): what policy/compiled.py traces."""
         tokens = self.action_in(x_t)
-        if ctx.prefix is not None:
-            tokens = torch.cat([ctx.prefix, tokens], dim=1)
+        if prefix is not None:
+            tokens = torch.cat([prefix, tokens], dim=1)
         tokens = tokens + self.pos
-        mods = self._grid_lookup(t, ctx)
         if mods is None:
             mods = self.modulation(t, tokens.dtype)
-        for block, kv, mod in zip(self.flow_blocks(), ctx.kv, mods):
-            tokens = block.run(tokens, kv, ctx.bias, mod)
-        if ctx.prefix is not None:
+        for block, kv_, mod in zip(self.flow_blocks(), kv, mods):
+            tokens = block.run(tokens, kv_, bias, mod)
+        if prefix is not None:
             tokens = tokens[:, 1:]
         return self.action_out(self.norm(tokens))
 

@@ -56,6 +56,7 @@ class Policy(nn.Module):
             self.expert = FlowExpert(cfg, self.backbone.width)
             self.anchor = IntentAnchor(cfg, self.backbone.width) if self.variant.anchor else None
         self._broker = ActionChunkBroker(cfg.n_action_steps)
+        self._compiled = None  # compile_inference(): traced graphs of the expert and anchor (policy/compiled.py)
 
     @property
     def device(self) -> torch.device:
@@ -88,11 +89,15 @@ class Policy(nn.Module):
     def intent(self, cond, state) -> Intent:
         """The regressed low-pass intent anchor (variants with an anchor only)."""
         if self.single_stack:  # the anchor stage; its state-token output is kept for the flow stage
-            *intent, memory = self.expert.anchor_stage(cond, state)
+            compiled = getattr(self, "_compiled", None)
+            got = compiled.anchor_stage(self.expert, cond, state) if compiled is not None else None
+            *intent, memory = got if got is not None else self.expert.anchor_stage(cond, state)
             self._stack_memory = (weakref.ref(cond), state, memory)
             return Intent(*intent)
         tokens, mask = cond.for_anchor()
-        return Intent(*self.anchor(tokens, mask, state))
+        compiled = getattr(self, "_compiled", None)
+        got = compiled.anchor(self.anchor, tokens, mask, state) if compiled is not None else None
+        return Intent(*(got if got is not None else self.anchor(tokens, mask, state)))
 
     def stack_memory(self, cond, state):
         """single_stack: the anchor stage's state-token output for (cond, state), which the flow stage's
@@ -161,9 +166,38 @@ class Policy(nn.Module):
             raise UserError(f"nfe must be ≥ 1, got {nfe}")
         cond, state = self.encode(batch)
         x0, _ = self.variant.source(self, cond, state, generator)
-        x1, path = self.variant.sampler(self, x0, cond, state, nfe)
+        got = self._compiled_sample(x0, cond, state, nfe) if getattr(self, "_compiled", None) is not None else None
+        x1, path = got if got is not None else self.variant.sampler(self, x0, cond, state, nfe)
         actions = self.normalizer.unnormalize(ACTION, x1)
         return (actions, path) if return_path else actions
+
+    def compile_inference(self, enabled: bool = True, **options) -> Policy:
+        """Turn the compiled inference path on (or off with `enabled=False`): `sample` then runs the
+        flow expert's whole integration and the anchor as traced, frozen graphs, one per shape
+        (policy/compiled.py), and falls back to the eager path, with a warning, where they cannot run.
+        Off by default. `options`: CompiledInference's (atol, optimize). Returns the policy."""
+        if enabled:
+            from resvla.policy.compiled import CompiledInference
+
+            self._compiled = CompiledInference(self, **options)
+        else:
+            self._compiled = None
+        return self
+
+    @property
+    def inference_compiled(self) -> bool:
+        return getattr(self, "_compiled", None) is not None
+
+    def _compiled_sample(self, x0, cond, state, nfe: int):
+        """(x1, path) from the compiled path, or None where the eager sampler must run."""
+        from resvla.policy.variants import euler_sampler, one_pass_sampler
+
+        sampler = self.variant.sampler
+        if sampler is not euler_sampler and sampler is not one_pass_sampler:
+            return None
+        one_pass = sampler is one_pass_sampler
+        ctx = self.expert_context(cond, state, None if one_pass else nfe)
+        return self._compiled.integrate(x0, ctx, nfe, one_pass=one_pass)
 
     @torch.no_grad()
     def select_action(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:

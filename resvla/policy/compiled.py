@@ -1,0 +1,228 @@
+"""An optional compiled inference path: the flow expert's whole chunk integration (every Euler step,
+or the one pass of regression/mip) traced with `torch.jit.trace` and frozen with `torch.jit.freeze`.
+
+    policy.compile_inference()          # Policy.sample uses it from now on (off by default)
+    resvla serve --compile ...          # the same from the command line (also resvla bench --compile)
+
+Why trace+freeze and not torch.compile: on the quickstart network at batch 1 (this repository's CPU)
+an earlier measurement gave 2.1× on the expert call for trace+freeze (0.2 s to trace) against 1.9×
+for torch.compile (13.6 s to compile); tracing the whole integration also removes the Python of
+the Euler loop (docs/speed.md).
+
+A traced graph holds one (batch, NFE, context length, dtype, device) shape and, frozen, the weights
+as constants, so graphs are kept in a small cache keyed by the inputs' shapes and by the expert's
+parameters (storage and version counters: an optimizer step or `load_state_dict` retraces). Where
+a graph cannot be used, the eager path runs, with one warning per reason: autograd on, the policy
+in training mode (dropout), autocast on, a trace that fails or whose first output does not match
+the eager one (`atol`). Outputs equal the eager path's within float tolerance
+(policy/compiled_test.py); the eager path itself is unchanged.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import OrderedDict
+
+import torch
+from torch import nn
+
+from resvla.nn.expert import ExpertContext, euler_grid
+
+CACHE_SIZE = 32  # traced graphs kept (least recently used dropped): context lengths × batch sizes × NFEs in use
+
+
+class _Integrate(nn.Module):
+    """The traced function: x0 and the chunk's context tensors → (x1, path (nfe + 1, B, T, D)), the
+    same operations as `flow.euler` over `FlowExpert.step` (or, `one_pass`, the expert's output at t = 0)."""
+
+    def __init__(self, expert, nfe: int, n_blocks: int, has_bias: bool, has_prefix: bool, one_pass: bool):
+        super().__init__()
+        self.expert = expert
+        self.nfe, self.n_blocks, self.has_bias, self.has_prefix, self.one_pass = nfe, n_blocks, has_bias, has_prefix, one_pass
+
+    def forward(self, x0: torch.Tensor, *flat: torch.Tensor):
+        n = 2 * self.n_blocks
+        kv = [(flat[2 * i], flat[2 * i + 1]) for i in range(self.n_blocks)]
+        bias = flat[n] if self.has_bias else None
+        n += self.has_bias
+        prefix = flat[n] if self.has_prefix else None
+        n += self.has_prefix
+        mods = flat[n:]
+        per_time = 6 * self.n_blocks
+
+        def at(i):
+            m = mods[i * per_time:(i + 1) * per_time]
+            return [tuple(m[6 * b:6 * b + 6]) for b in range(self.n_blocks)]
+
+        if self.one_pass:
+            x1 = self.expert.velocity_from(x0, kv, bias, prefix, at(0))
+            return x1, torch.stack([x0, x1])
+        dt = 1.0 / self.nfe
+        x, path = x0, [x0]
+        for i in range(self.nfe):
+            x = x + dt * self.expert.velocity_from(x, kv, bias, prefix, at(i))
+            path.append(x)
+        return x, torch.stack(path)
+
+
+class CompiledInference:
+    """The traced graphs of one policy (its expert's integration, its anchor), by shape; each method
+    returns None where the eager path must run instead (see the module's docstring)."""
+
+    def __init__(self, policy, atol: float = 1e-4, optimize: bool = False):
+        self.expert = policy.expert
+        self.atol, self.optimize = atol, optimize
+        self._graphs: OrderedDict = OrderedDict()
+        self._failed: set = set()
+        self._warned: set = set()
+        self._params: dict = {}  # id(module) → its parameters, listed once
+
+    def _warn(self, reason: str) -> None:
+        if reason not in self._warned:
+            self._warned.add(reason)
+            warnings.warn(f"compiled inference: {reason}; running the eager path", RuntimeWarning, stacklevel=3)
+
+    def _eager(self, module: nn.Module, device: torch.device) -> bool:
+        """True (with the reason's one warning) where a traced graph must not run."""
+        if torch.is_grad_enabled():
+            reason = "autograd is on"
+        elif module.training:
+            reason = "the policy is in training mode"
+        elif torch.is_autocast_enabled(device.type):
+            reason = "autocast is on"  # a graph traced without it would ignore it
+        else:
+            return False
+        self._warn(reason)
+        return True
+
+    def integrate(self, x0: torch.Tensor, ctx: ExpertContext, nfe: int, one_pass: bool = False):
+        """(x1, path) as the eager sampler would give them, or None (then run the eager sampler)."""
+        if self._eager(self.expert, x0.device):
+            return None
+        times = [0.0] if one_pass else euler_grid(nfe, x0.dtype).tolist()
+        grid = ctx.grid
+        if not all(tv in grid for tv in times):  # a context primed for another NFE, or for none
+            grid = self.expert.grid_modulation(1 if one_pass else nfe, x0.dtype, x0.device)
+        mods = [grid[tv] for tv in times]
+        fixed = [t for pair in ctx.kv for t in pair]
+        if ctx.bias is not None:
+            fixed.append(ctx.bias)
+        if ctx.prefix is not None:
+            fixed.append(ctx.prefix)
+        flat = [*fixed, *(m for per_block in mods for mod in per_block for m in mod)]
+        shapes = ("integrate", one_pass, nfe, x0.dtype, str(x0.device), ctx.bias is not None,
+                  ctx.prefix is not None, *(tuple(t.shape) for t in (x0, *fixed)))
+        return self._run(shapes, lambda: _Integrate(self.expert, nfe, len(ctx.kv), ctx.bias is not None,
+                                                    ctx.prefix is not None, one_pass), (x0, *flat))
+
+    def anchor(self, anchor, tokens: torch.Tensor, mask: torch.Tensor | None, state: torch.Tensor | None):
+        """IntentAnchor's outputs (anchor, coefficients, low-pass mask, k) for these inputs, or None (then
+        call the module eagerly)."""
+        if self._eager(anchor, tokens.device):
+            return None
+        inputs = tuple(t for t in (tokens, mask, state) if t is not None)
+        shapes = ("anchor", id(anchor), mask is not None, state is not None, tokens.dtype, str(tokens.device),
+                  *(tuple(t.shape) for t in inputs))
+        return self._run(shapes, lambda: _Anchor(anchor, mask is not None, state is not None), inputs,
+                         weights=anchor)
+
+    def anchor_stage(self, stack, cond, state: torch.Tensor | None):
+        """The single stack's `anchor_stage(cond, state)` outputs, or None (then run it eagerly)."""
+        if self._eager(stack, cond.tokens.device):
+            return None
+        tokens, mask = cond.for_anchor()
+        layers = cond.anchor_layer_count()
+        inputs = tuple(t for t in (tokens, mask, state) if t is not None)
+        shapes = ("anchor stage", id(stack), layers, mask is not None, state is not None, tokens.dtype,
+                  str(tokens.device), *(tuple(t.shape) for t in inputs))
+        got = self._run(shapes, lambda: _AnchorStage(stack, layers, mask is not None, state is not None), inputs,
+                        weights=stack)
+        if got is None:
+            return None
+        return (*got, None) if state is None else got
+
+    # ---- the cache ---------------------------------------------------------------------------------
+    def _weights_key(self, module: nn.Module) -> tuple:
+        """Changes when a weight changes in place (an optimizer step, load_state_dict) or moves (`.to`)."""
+        params = self._params.get(id(module))
+        if params is None:
+            params = self._params[id(module)] = list(module.parameters())
+        return tuple((p.data_ptr(), p._version) for p in params)
+
+    def _run(self, shapes: tuple, make, inputs: tuple, weights: nn.Module | None = None):
+        if shapes in self._failed:
+            return None
+        wkey = self._weights_key(weights if weights is not None else self.expert)
+        hit = self._graphs.get(shapes)
+        if hit is not None and hit[0] == wkey:
+            self._graphs.move_to_end(shapes)
+            return hit[1](*inputs)
+        graph = self._trace(shapes, make().eval(), inputs)
+        if graph is None:
+            return None
+        self._graphs[shapes] = (wkey, graph)
+        while len(self._graphs) > CACHE_SIZE:
+            self._graphs.popitem(last=False)
+        return graph(*inputs)
+
+    def _trace(self, shapes, module, inputs):
+        try:
+            with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+                # the tracer's own warnings (TracerWarning; DeprecationWarning: torch.jit is deprecated from
+                # torch 2.10 on) say nothing a user can act on: the graph is checked against eager below
+                warnings.simplefilter("ignore")
+                example = tuple(t.clone() for t in inputs)  # normal tensors, also under inference_mode
+                graph = torch.jit.freeze(torch.jit.trace(module, example, check_trace=False))
+                if self.optimize:
+                    graph = torch.jit.optimize_for_inference(graph)
+                got, want = graph(*example), module(*example)
+            ok = all(torch.allclose(g.float(), w.float(), atol=self.atol, rtol=1e-4) for g, w in zip(got, want))
+        except Exception as e:  # noqa: BLE001 — whatever the tracer cannot handle runs eagerly
+            self._failed.add(shapes)
+            self._warn(f"cannot trace {shapes[0]} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+            return None
+        if not ok:
+            self._failed.add(shapes)
+            self._warn(f"the traced {shapes[0]}'s output differs from the eager one")
+            return None
+        return graph
+
+
+class _Anchor(nn.Module):
+    """IntentAnchor's forward with its optional inputs as flags (a traced graph takes tensors only)."""
+
+    def __init__(self, anchor, has_mask: bool, has_state: bool):
+        super().__init__()
+        self.anchor, self.has_mask, self.has_state = anchor, has_mask, has_state
+
+    def forward(self, tokens: torch.Tensor, *rest: torch.Tensor):
+        mask = rest[0] if self.has_mask else None
+        state = rest[-1] if self.has_state else None
+        return self.anchor(tokens, mask, state)
+
+
+class _AnchorCondition:
+    """What `SingleStack.anchor_stage` reads of a Condition."""
+
+    def __init__(self, tokens, mask, layers: int):
+        self.tokens, self.mask, self.layers = tokens, mask, layers
+
+    def for_anchor(self):
+        return self.tokens, self.mask
+
+    def anchor_layer_count(self) -> int:
+        return self.layers
+
+
+class _AnchorStage(nn.Module):
+    """The single stack's anchor stage on tensors; without state its last output (None) is left off."""
+
+    def __init__(self, stack, layers: int, has_mask: bool, has_state: bool):
+        super().__init__()
+        self.stack, self.layers, self.has_mask, self.has_state = stack, layers, has_mask, has_state
+
+    def forward(self, tokens: torch.Tensor, *rest: torch.Tensor):
+        mask = rest[0] if self.has_mask else None
+        state = rest[-1] if self.has_state else None
+        out = self.stack.anchor_stage(_AnchorCondition(tokens, mask, self.layers), state)
+        return out if self.has_state else out[:-1]
