@@ -38,6 +38,10 @@ CASES = [("resvla", "paper"), ("resvla", "release"), ("pi0", None), ("regression
 
 
 def main() -> None:
+    # One thread, always: matmul reductions split across threads round differently, so the digests
+    # printed at the default thread count depended on the machine (2 vs 1 threads gave other digests
+    # for the same code). Every resvla command also trains on one thread.
+    torch.set_num_threads(1)
     for variant, preset in CASES:
         torch.manual_seed(0)
         cfg = make_config(variant, preset, action_dim=D, state_dim=S, chunk_size=T, n_action_steps=4, hidden=32,
