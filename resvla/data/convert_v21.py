@@ -64,6 +64,7 @@ from resvla.data.format import (
     _hf_feature,
     _write_json,
     concat_videos,
+    read_info,
 )
 from resvla.errors import UserError
 
@@ -86,15 +87,7 @@ INFO_ORDER = ("codebase_version", "fps", "features", "total_episodes", "total_fr
 def _load_info(src: Path) -> dict:
     if not src.is_dir():
         raise UserError(f"no dataset at {src} (not a folder)")
-    path = src / INFO_PATH
-    if not path.exists():
-        raise UserError(f"{src} is not a LeRobot dataset: {INFO_PATH} is missing")
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise UserError(f"{path} is not valid JSON: {e}") from e
-    if not isinstance(info, dict):
-        raise UserError(f"{path} must hold a JSON object, got {type(info).__name__}")
+    info, path = read_info(src), src / INFO_PATH
     version = info.get("codebase_version")
     if version != V21:
         hint = " (already v3.0: read it as it is)" if version == V30 else (

@@ -852,6 +852,21 @@ def _read_tasks(path: Path) -> list[str]:
     return [strings[i] for i in order]
 
 
+def read_info(root: Path) -> dict:
+    """`root`'s meta/info.json as a dict, any LeRobot version; a missing, unreadable or non-object file is a
+    one-line UserError (read_dataset and the v2.1 converter share it)."""
+    info_path = root / INFO_PATH
+    if not info_path.exists():
+        raise UserError(f"{root} is not a LeRobot dataset: {INFO_PATH} is missing")
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, ValueError) as e:
+        raise UserError(f"{info_path} is not valid JSON: {e}") from e
+    if not isinstance(info, dict):
+        raise UserError(f"{info_path} must hold a JSON object, got {type(info).__name__}")
+    return info
+
+
 def read_dataset(root) -> StoredDataset:
     """Open a LeRobotDataset v3.0 written by us or by LeRobot; UserError if missing or broken.
     `root` is a folder, or a hub dataset id `org/name` (resvla.policy.hub: LeRobot's cache, the Hugging
@@ -864,15 +879,7 @@ def read_dataset(root) -> StoredDataset:
     root = Path(root)
     if not root.exists():
         raise UserError(f"no dataset at {root} (the folder does not exist)")
-    info_path = root / INFO_PATH
-    if not info_path.exists():
-        raise UserError(f"{root} is not a LeRobot dataset: {INFO_PATH} is missing")
-    try:
-        info = json.loads(info_path.read_text())
-    except (OSError, ValueError) as e:
-        raise UserError(f"{info_path} is not valid JSON: {e}") from e
-    if not isinstance(info, dict):
-        raise UserError(f"{info_path} must hold a JSON object, got {type(info).__name__}")
+    info, info_path = read_info(root), root / INFO_PATH
     version = info.get("codebase_version")
     if version == "v2.1":
         raise UserError(f"{root} is a LeRobot v2.1 dataset; convert it to {CODEBASE_VERSION} with "
