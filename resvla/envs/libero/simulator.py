@@ -18,7 +18,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from resvla.envs.protocol import EnvSettings
+from resvla.envs.protocol import EnvSettings, step_env
 from resvla.envs.seeds import split_and_index
 from resvla.errors import UserError
 
@@ -61,7 +61,7 @@ class SeededScenes(gym.Wrapper):
     skips_render = True  # LiberoEnv's step(action, render=False), passed through
 
     def step(self, action, render: bool = True):
-        return self.env.step(action) if render else self.env.step(action, render=False)
+        return step_env(self.env, action, render)
 
     def expert_action(self):
         return self.env.unwrapped.expert_action()

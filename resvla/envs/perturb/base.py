@@ -13,6 +13,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+# the module, not the name: protocol imports perturb.spec, so it is only half loaded when this runs
+from resvla.envs import protocol
 from resvla.envs.perturb.spec import AXES
 
 STREAM = 0x9E57  # apart from the env's streams ([seed, 1], [seed, 2]) and the styles' (0x5747)
@@ -66,10 +68,7 @@ class Perturbation(gym.Wrapper):
         return obs, info
 
     def step(self, action, render: bool = True):
-        if render:
-            obs, reward, terminated, truncated, info = self.env.step(action)
-        else:
-            obs, reward, terminated, truncated, info = self.env.step(action, render=False)
+        obs, reward, terminated, truncated, info = protocol.step_env(self.env, action, render)
         if self.severity:
             obs = self.on_step(obs) if render else self.on_unrendered_step(obs)
         return obs, reward, terminated, truncated, info
