@@ -89,14 +89,12 @@ class Policy(nn.Module):
     def intent(self, cond, state) -> Intent:
         """The regressed low-pass intent anchor (variants with an anchor only)."""
         if self.single_stack:  # the anchor stage; its state-token output is kept for the flow stage
-            compiled = getattr(self, "_compiled", None)
-            got = compiled.anchor_stage(self.expert, cond, state) if compiled is not None else None
+            got = self._compiled.anchor_stage(self.expert, cond, state) if self._compiled is not None else None
             *intent, memory = got if got is not None else self.expert.anchor_stage(cond, state)
             self._stack_memory = (weakref.ref(cond), state, memory)
             return Intent(*intent)
         tokens, mask = cond.for_anchor()
-        compiled = getattr(self, "_compiled", None)
-        got = compiled.anchor(self.anchor, tokens, mask, state) if compiled is not None else None
+        got = self._compiled.anchor(self.anchor, tokens, mask, state) if self._compiled is not None else None
         return Intent(*(got if got is not None else self.anchor(tokens, mask, state)))
 
     def stack_memory(self, cond, state):
@@ -166,7 +164,7 @@ class Policy(nn.Module):
             raise UserError(f"nfe must be ≥ 1, got {nfe}")
         cond, state = self.encode(batch)
         x0, _ = self.variant.source(self, cond, state, generator)
-        got = self._compiled_sample(x0, cond, state, nfe) if getattr(self, "_compiled", None) is not None else None
+        got = self._compiled_sample(x0, cond, state, nfe) if self._compiled is not None else None
         x1, path = got if got is not None else self.variant.sampler(self, x0, cond, state, nfe)
         actions = self.normalizer.unnormalize(ACTION, x1)
         return (actions, path) if return_path else actions
@@ -186,7 +184,7 @@ class Policy(nn.Module):
 
     @property
     def inference_compiled(self) -> bool:
-        return getattr(self, "_compiled", None) is not None
+        return self._compiled is not None
 
     def _compiled_sample(self, x0, cond, state, nfe: int):
         """(x1, path) from the compiled path, or None where the eager sampler must run."""
