@@ -68,3 +68,37 @@ def test_every_override_taking_command_names_the_train_keys(name, capsys):
         cli.main([name, "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert "KEY=VALUE" in out and "--list-keys" in out and "policy." in out
+
+
+@pytest.mark.parametrize("name", ["eval", "serve"])
+def test_compile_takes_a_backend_or_defaults_to_trace(name, capsys, monkeypatch):
+    got = {}
+    monkeypatch.setattr(cli.importlib, "import_module", _recording(cli.importlib.import_module, got))
+    for argv, want in [(["--compile"], "trace"), (["--compile", "inductor"], "inductor"), ([], None)]:
+        with pytest.raises(_Parsed):
+            cli.main([name, "--policy", "x", *argv])
+        assert got["args"].compile == want
+    with pytest.raises(SystemExit) as e:
+        cli.main([name, "--policy", "x", "--compile", "tensorrt"])
+    assert e.value.code == 2 and "invalid choice: 'tensorrt'" in capsys.readouterr().err
+
+
+class _Parsed(Exception):
+    pass
+
+
+def _recording(import_module, got):
+    """import_module whose command module's run() records the parsed arguments instead of running."""
+    def load(name):
+        mod = import_module(name)
+
+        class Wrapped:
+            configure = staticmethod(mod.configure)
+
+            @staticmethod
+            def run(args):
+                got["args"] = args
+                raise _Parsed
+
+        return Wrapped
+    return load

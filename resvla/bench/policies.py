@@ -213,17 +213,19 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
               nfes: list[int] = (1, 2, 4, 10), batches: list[int] = (1, 32), repeats: int = 20, warmup: int = 10,
               train_batch: int = 64, train_window: int = 10, train_windows: int = 3, num_workers: int = 0,
               threads: int = 1, image_size: int = 0, arms=ARMS, progress: bool = True,
-              compile: bool = False) -> dict:
+              compile: tuple[str, ...] = (), train_compile: bool = False) -> dict:
     """Every measurement, as one JSON-ready dict. The arms are interleaved call by call (latency) and
     step by step (training); the matmul peak is sampled between rounds of the training steps.
     `train_window × train_windows` timed training steps per arm follow `train_window` warm-up steps;
     `num_workers` is kept for the record (the steps run on one pre-collated batch; data loading is
-    timed on its own). With `compile`, every flow arm also runs as `NAME+compiled` (a copy with
-    `Policy.compile_inference()`, policy/compiled.py), interleaved with the eager arms in the latency
-    rounds; training is eager only (the compiled path is inference only)."""
+    timed on its own). With `compile` (backends of policy/compiled.py: "trace", "inductor"), every arm
+    also runs as `NAME+BACKEND` (a copy with `Policy.compile_inference(backend=BACKEND)`), interleaved
+    with the eager arms in the latency rounds; a graph is built in the warm-up calls. With
+    `train_compile`, every arm also trains as `NAME+compile` (a copy with `resvla train compile=true`'s
+    torch.compile of the expert and anchor, compiled in the warm-up steps)."""
     import copy
 
-    from resvla.train.trainer import make_adamw
+    from resvla.train.trainer import compile_heads, make_adamw
 
     torch.set_num_threads(threads)
     tmp = None
@@ -244,7 +246,8 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
                         "frames": len(dataset), "cameras": dataset.image_keys,
                         "state_dim": int(dataset.states.shape[1]) if dataset.states is not None else 0},
             "policy_overrides": overrides, "repeats": repeats, "warmup": warmup,
-            "latency": [], "train": [], "interleaved": True, "compile": bool(compile),
+            "latency": [], "train": [], "interleaved": True, "compile": list(compile),
+            "train_compile": bool(train_compile),
         }
         names = [arm_name(*arm) for arm in arms]
         policies = {arm_name(*arm): make_policy(*arm[:2], dataset, overrides, *arm[2:]) for arm in arms}
@@ -252,9 +255,9 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
         result["trainable_params"] = {n: sum(p.numel() for p in pol.parameters() if p.requires_grad)
                                       for n, pol in policies.items()}
         timed = dict(policies)
-        if compile:
+        for backend in compile:
             for n, pol in policies.items():
-                timed[f"{n}+compiled"] = copy.deepcopy(pol).compile_inference()
+                timed[f"{n}+{backend}"] = copy.deepcopy(pol).compile_inference(backend=backend)
         cases = [(nfe, b) for nfe in nfes for b in batches]
         bar = tqdm(total=len(cases) + 1, desc="bench", unit="job", disable=None if progress else True, dynamic_ncols=True)
         gen = torch.Generator().manual_seed(0)
@@ -266,9 +269,9 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
                 calls = {n: (lambda pol=pol, batch=batch, nfe=nfe: pol.sample(batch, nfe=nfe, generator=gen))
                          for n, pol in todo.items()}
                 times = interleaved(calls, repeats, warmup)
-                # a traced graph runs outside Python's dispatch, where FlopCounterMode counts: the eager arm's
+                # a compiled graph runs outside Python's dispatch, where FlopCounterMode counts: the eager arm's
                 flops = {n: count_flops(fn) for n, fn in calls.items() if not timed[n].inference_compiled}
-                flops.update({n: flops[n.removesuffix("+compiled")] for n in calls if n not in flops})
+                flops.update({n: flops[n.split("+")[0]] for n in calls if n not in flops})
             for n, ts in times.items():
                 med = statistics.median(ts) * 1000
                 flow_ = timed[n].variant.flow
@@ -282,17 +285,22 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
         bar.set_postfix(now="training steps")
         steps = train_window * train_windows
         train_batch_ = first_batch(dataset, train_batch)
-        fns, flops = {}, {}
-        for n, pol in policies.items():
+        fns, flops, trained = {}, {}, dict(policies)
+        if train_compile:
+            for n, pol in policies.items():
+                trained[f"{n}+compile"] = copy.deepcopy(pol)
+                compile_heads(trained[f"{n}+compile"])
+        for n, pol in trained.items():
             pol.train()
             opt = make_adamw([{"params": [p for p in pol.parameters() if p.requires_grad]}], lr=1e-4)
             fns[n] = _train_step(pol, opt, train_batch_)
-            fns[n]()  # the optimizer's state exists before FLOPs are counted
-            flops[n] = count_flops(fns[n])
+            fns[n]()  # the optimizer's state exists (and a compiled arm is compiled) before timing
+            # compiled kernels run outside Python's dispatch, where FlopCounterMode counts: the eager arm's
+            flops[n] = count_flops(fns[n]) if n in policies else flops[n.removesuffix("+compile")]
         peaks: list[float] = []
         times = interleaved(fns, steps, train_window, between=lambda: peaks.append(matmul_peak()))
         data_s = time_calls(lambda: first_batch(dataset, train_batch), max(3, min(steps, 10)), 1)
-        for pol in policies.values():
+        for pol in trained.values():
             pol.eval()
         peak = statistics.median(peaks)
         data_med = statistics.median(data_s)
@@ -300,17 +308,19 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
         for n, ts in times.items():
             step_s = statistics.median(ts)
             result["train"].append({
-                "policy": n, "variant": policies[n].config.variant, "batch_size": train_batch,
+                "policy": n, "variant": trained[n].config.variant, "batch_size": train_batch,
+                "compiled": n not in policies,
                 "step_ms": step_s * 1000, "step_ms_p90": float(np.quantile(ts, 0.9)) * 1000,
                 "samples_per_s": train_batch / step_s, "data_ms": data_med * 1000,
                 "data_share": data_med / (data_med + step_s), "num_workers": num_workers, "steps_timed": steps,
                 "flops": flops[n], "gflops_per_s": flops[n] / step_s / 1e9,
                 "peak_fraction": flops[n] / step_s / 1e9 / peak,
-                "params": result["params"][n], "trainable_params": result["trainable_params"][n],
+                "params": result["params"][n.split("+")[0]],
+                "trainable_params": result["trainable_params"][n.split("+")[0]],
                 # the same fixed batch every step: the first step's loss, the mean of the last `train_window`
                 "steps_total": len(fns[n].losses), "loss_first": fns[n].losses[0],
                 "loss_last": statistics.fmean(fns[n].losses[-train_window:]),
-                "architecture": policies[n].config.architecture})
+                "architecture": trained[n].config.architecture})
         _ratios(result["train"], "step_ms", (), names[-2] if len(names) > 1 else names[0])
         result["load_avg_1min_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
         bar.update(1)
@@ -385,6 +395,18 @@ def _fractions(text: str) -> list[float]:
     return values
 
 
+def _backends(text: str) -> list[str]:
+    from resvla.policy.compiled import BACKENDS
+
+    values = [x.strip() for x in text.split(",") if x.strip()]
+    if "=" in text:  # `--compile policy.hidden=64`: the optional value took an override
+        raise argparse.ArgumentTypeError(f"expected a comma list of {', '.join(BACKENDS)}, got the override "
+                                         f"{text!r}: write the backend (--compile trace {text}) or the overrides first")
+    if not values or any(v not in BACKENDS for v in values):
+        raise argparse.ArgumentTypeError(f"expected a comma list of {', '.join(BACKENDS)}, got {text!r}")
+    return list(dict.fromkeys(values))
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON here")
     parser.add_argument("--markdown", default=None, metavar="FILE", help="also write the tables as markdown here")
@@ -408,9 +430,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="data-loader worker processes in the training step (default: 0)")
     tc.add_overrides_argument(parser, "policy config overrides for every variant, in resvla train's names "
                                       "(resvla train --list-keys), e.g. policy.hidden=64 policy.expert_depth=3")
-    parser.add_argument("--compile", action="store_true",
-                        help="also time every arm's compiled inference path (Policy.compile_inference: traced, "
-                             "frozen graphs) as NAME+compiled, interleaved with the eager arms (latency only)")
+    parser.add_argument("--compile", type=_backends, nargs="?", const=["trace"], default=[], metavar="BACKENDS",
+                        help="also time every arm's compiled inference path (Policy.compile_inference) as "
+                             "NAME+BACKEND, interleaved with the eager arms: a comma list of trace (torch.jit "
+                             "trace+freeze, ≈0.1–1 s a shape) and inductor (AOTInductor, C++; ≈10–40 s a shape); "
+                             "--compile alone is trace")
+    parser.add_argument("--train-compile", action="store_true",
+                        help="also time every arm's training step with `resvla train compile=true` (torch.compile "
+                             "of the expert and anchor; ≈1 min to compile an arm on 2 cores) as NAME+compile")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -424,7 +451,8 @@ def run(args: argparse.Namespace) -> int:
                        train_window=window, train_windows=max(1, -(-args.train_steps // window)),
                        num_workers=args.num_workers, threads=args.threads, image_size=args.image_size,
                        arms=with_single_stack(ARMS, args.single_stack),
-                       progress=not args.no_progress, compile=args.compile)
+                       progress=not args.no_progress, compile=tuple(args.compile),
+                       train_compile=args.train_compile)
     text = markdown(result)
     print(text)
     if args.json:

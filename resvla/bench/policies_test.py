@@ -1,5 +1,6 @@
 """The benchmark runs end to end on a tiny network and emits every JSON field and table row."""
 
+import argparse
 import json
 import math
 
@@ -78,15 +79,22 @@ def test_more_integration_steps_take_longer(tmp_path):
 def test_compile_adds_interleaved_compiled_arms_for_latency_only(tmp_path):
     result = bench.run_bench(nfes=[1, 2], batches=[1], repeats=2, warmup=1, train_batch=4, train_window=2,
                              train_windows=1, overrides=TINY, arms=(("resvla", "paper"), ("pi0", "default")),
-                             progress=False, compile=True, work=tmp_path)
-    assert result["compile"] is True
+                             progress=False, compile=("trace",), work=tmp_path)
+    assert result["compile"] == ["trace"] and result["train_compile"] is False
     names = {r["policy"] for r in result["latency"]}
-    assert names == {"resvla-paper", "pi0", "resvla-paper+compiled", "pi0+compiled"}
+    assert names == {"resvla-paper", "pi0", "resvla-paper+trace", "pi0+trace"}
     for r in result["latency"]:
-        assert r["compiled"] == r["policy"].endswith("+compiled") and r["ms_median"] > 0
+        assert r["compiled"] == r["policy"].endswith("+trace") and r["ms_median"] > 0
         if r["compiled"]:  # FLOPs of the same call, counted on the eager arm
-            twin = next(x for x in result["latency"] if x["policy"] == r["policy"].removesuffix("+compiled")
+            twin = next(x for x in result["latency"] if x["policy"] == r["policy"].removesuffix("+trace")
                         and (x["nfe"], x["batch"]) == (r["nfe"], r["batch"]))
             assert r["flops"] == twin["flops"] > 0
     assert [r["policy"] for r in result["train"]] == ["resvla-paper", "pi0"]
-    assert "| resvla-paper+compiled |" in bench.markdown(result)
+    assert "| resvla-paper+trace |" in bench.markdown(result)
+
+
+def test_compile_backends_are_checked_on_the_command_line():
+    assert bench._backends("inductor,trace,inductor") == ["inductor", "trace"]
+    for bad in ("", "tensorrt", "trace,jit", "policy.hidden=64"):
+        with pytest.raises(argparse.ArgumentTypeError, match="trace, inductor"):
+            bench._backends(bad)

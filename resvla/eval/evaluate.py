@@ -59,6 +59,7 @@ from resvla.envs.perturb.language import load_instructions
 from resvla.envs.protocol import IMAGE_PREFIX, common_max_episode_steps, step_env
 from resvla.errors import UserError
 from resvla.eval.metrics import rate_summary
+from resvla.policy import COMPILE_BACKENDS
 from resvla.policy.lookup import CONFIG_FILE, WEIGHTS_FILE, resolve_policy_dir
 
 EXPERT = "expert"
@@ -97,7 +98,7 @@ class WorkerSpec:
     token: str | None = None
     noise_seed: int = 0  # mixed into every episode's flow-noise seed (the same in every worker)
     allow_backbone: bool = False  # Policy.from_pretrained's allow_backbone
-    compile: bool = False  # Policy.compile_inference() on every loaded copy (docs/speed.md)
+    compile: str | None = None  # a Policy.compile_inference backend for every loaded copy (docs/speed.md)
     served_config: Any = None  # policy_in="main": the PolicyConfig of the policy the main process runs
 
 
@@ -256,7 +257,7 @@ def _load_policy(spec: WorkerSpec):
 
     _LOADS[0] += 1
     policy = Policy.from_pretrained(spec.policy_dir, map_location=spec.device, allow_backbone=spec.allow_backbone or None)
-    return policy.compile_inference() if spec.compile else policy
+    return policy.compile_inference(backend=spec.compile) if spec.compile else policy
 
 
 def _make_controller(spec: WorkerSpec, policy=None):
@@ -645,7 +646,7 @@ def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe:
              progress: bool = True, camera: str | None = None, paraphrase: bool = False,
              envs_per_worker: int = 4, device: str = "cpu", max_episode_steps: int | None = None,
              token: str | None = None, perturb: str | None = None, perturb_instructions: str | None = None,
-             allow_backbone: bool = False, policy_in: str = "auto", compile: bool = False) -> dict:
+             allow_backbone: bool = False, policy_in: str = "auto", compile: str | None = None) -> dict:
     """Evaluate `policy` closed-loop: a checkpoint (or run) directory, "expert", a `Policy`
     object, or the ws://HOST:PORT address of a `resvla serve` server (with `token`).
 
@@ -874,9 +875,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=None,
                         help="episode step limit (default: the simulator's, 300 for Meta-World); an episode ends at its "
                              "first success")
-    parser.add_argument("--compile", action="store_true",
-                        help="run the policy's inference as traced, frozen graphs (Policy.compile_inference, "
-                             "docs/speed.md); the same episodes within float tolerance. Off by default")
+    parser.add_argument("--compile", nargs="?", const="trace", default=None, choices=COMPILE_BACKENDS,
+                        help="run the policy's inference as compiled graphs (Policy.compile_inference, docs/speed.md): "
+                             "trace (torch.jit, the default of --compile; ≈0.1–1 s a shape) or inductor (AOTInductor, "
+                             "C++, ≈2× faster at batch 1, ≈10–40 s a shape); the same episodes within float "
+                             "tolerance. Off by default")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -906,7 +909,7 @@ def run(args: argparse.Namespace) -> int:
         paraphrase=args.paraphrase, envs_per_worker=args.envs_per_worker, device=args.device,
         max_episode_steps=args.max_steps, token=args.token, perturb=args.perturb,
         perturb_instructions=args.instructions, allow_backbone=args.allow_backbone,
-        policy_in=getattr(args, "policy_in", "auto"), compile=getattr(args, "compile", False),
+        policy_in=getattr(args, "policy_in", "auto"), compile=getattr(args, "compile", None),
     )
     print(summary_markdown(summary))
     print(f"results: {out / 'summary.md'}  ·  {out / EPISODES_FILE}", file=sys.stderr)

@@ -4,7 +4,10 @@ checkpoint lookup."""
 
 # `from resvla.policy import Policy` works, but importing the package does not import
 # torch: lookup.py serves processes that never need it (the expert's eval workers, 1.5 s each).
-__all__ = ["Policy", "PolicyConfig", "make_config"]
+__all__ = ["COMPILE_BACKENDS", "Policy", "PolicyConfig", "make_config"]
+
+# Policy.compile_inference's backends (policy/compiled.py), here for command lines that do not import torch.
+COMPILE_BACKENDS = ("trace", "inductor")
 
 
 def __getattr__(name: str):

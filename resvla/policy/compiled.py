@@ -1,21 +1,26 @@
 """An optional compiled inference path: the flow expert's whole chunk integration (every Euler step,
-or the one pass of regression/mip) traced with `torch.jit.trace` and frozen with `torch.jit.freeze`.
+or the one pass of regression/mip) and the intent anchor as graphs, one per input shape.
 
-    policy.compile_inference()          # Policy.sample uses it from now on (off by default)
-    resvla serve --compile ...          # the same from the command line (also resvla bench --compile)
+    policy.compile_inference()                    # backend "trace": torch.jit.trace + torch.jit.freeze
+    policy.compile_inference(backend="inductor")  # AOTInductor: torch.export, then C++ built by inductor
+    resvla serve --compile [trace|inductor] ...   # the same from the command line (also eval, bench)
 
-Why trace+freeze and not torch.compile: on the quickstart network at batch 1 (this repository's CPU)
-an earlier measurement gave 2.1× on the expert call for trace+freeze (0.2 s to trace) against 1.9×
-for torch.compile (13.6 s to compile); tracing the whole integration also removes the Python of
-the Euler loop (docs/speed.md).
+Two backends, because they trade start-up for speed (docs/speed.md, quickstart network, batch 1,
+NFE-4 integration, 2-core AVX-512 CPU, idle): "trace" takes 0.1–0.8 s per shape and ran the
+integration in 1.5–2.0 ms (eager 2.0); "inductor" takes 12–40 s per shape (a C++ compiler must be
+installed; inductor's on-disk cache makes a repeat quicker) and ran it in 0.93–0.96 ms, because it
+fuses the elementwise, normalisation and adaLN ops around the matmuls into generated loops instead
+of one kernel call each. "trace" is the default: an evaluation of a few thousand chunks would not
+win back the compile time. torch.jit is deprecated from torch 2.10 on; when a torch drops it, the
+trace fails and the eager path runs (below), while "inductor" goes on.
 
-A traced graph holds one (batch, NFE, context length, dtype, device) shape and, frozen, the weights
-as constants, so graphs are kept in a small cache keyed by the inputs' shapes and by the expert's
-parameters (storage and version counters: an optimizer step or `load_state_dict` retraces). Where
-a graph cannot be used, the eager path runs, with one warning per reason: autograd on, the policy
-in training mode (dropout), autocast on, a trace that fails or whose first output does not match
-the eager one (`atol`). Outputs equal the eager path's within float tolerance
-(policy/compiled_test.py); the eager path itself is unchanged.
+A graph holds one (batch, NFE, context length, dtype, device) shape and the weights as constants, so
+graphs are kept in a small cache keyed by the inputs' shapes and by the module's parameters (storage
+and version counters: an optimizer step or `load_state_dict` rebuilds). Where a graph cannot be
+used, the eager path runs, with one warning per reason: autograd on, the policy in training mode
+(dropout), autocast on, a build that fails or whose first output does not match the eager one
+(`atol`). Outputs equal the eager path's within float tolerance (policy/compiled_test.py); the eager
+path itself is unchanged.
 """
 
 from __future__ import annotations
@@ -27,8 +32,10 @@ import torch
 from torch import nn
 
 from resvla.nn.expert import ExpertContext, euler_grid
+from resvla.policy import COMPILE_BACKENDS
 
-CACHE_SIZE = 32  # traced graphs kept (least recently used dropped): context lengths × batch sizes × NFEs in use
+CACHE_SIZE = 32  # graphs kept (least recently used dropped): context lengths × batch sizes × NFEs in use
+BACKENDS = COMPILE_BACKENDS
 
 
 class _Integrate(nn.Module):
@@ -66,12 +73,17 @@ class _Integrate(nn.Module):
 
 
 class CompiledInference:
-    """The traced graphs of one policy (its expert's integration, its anchor), by shape; each method
-    returns None where the eager path must run instead (see the module's docstring)."""
+    """The compiled graphs of one policy (its expert's integration, its anchor), by shape; each method
+    returns None where the eager path must run instead (see the module's docstring). `optimize`
+    (trace only) adds `torch.jit.optimize_for_inference` (oneDNN; not bit-equal, see docs/speed.md)."""
 
-    def __init__(self, policy, atol: float = 1e-4, optimize: bool = False):
+    def __init__(self, policy, atol: float = 1e-4, optimize: bool = False, backend: str = "trace"):
+        if backend not in BACKENDS:
+            raise ValueError(f"compiled inference backend must be one of {', '.join(BACKENDS)}, not {backend!r}")
+        if optimize and backend != "trace":
+            raise ValueError("optimize=True is torch.jit's optimize_for_inference: backend='trace' only")
         self.expert = policy.expert
-        self.atol, self.optimize = atol, optimize
+        self.atol, self.optimize, self.backend = atol, optimize, backend
         self._graphs: OrderedDict = OrderedDict()
         self._failed: set = set()
         self._warned: set = set()
@@ -157,7 +169,7 @@ class CompiledInference:
         if hit is not None and hit[0] == wkey:
             self._graphs.move_to_end(shapes)
             return hit[1](*inputs)
-        graph = self._trace(shapes, make().eval(), inputs)
+        graph = self._build(shapes, make().eval(), inputs)
         if graph is None:
             return None
         self._graphs[shapes] = (wkey, graph)
@@ -165,27 +177,40 @@ class CompiledInference:
             self._graphs.popitem(last=False)
         return graph(*inputs)
 
-    def _trace(self, shapes, module, inputs):
+    def _build(self, shapes, module, inputs):
         try:
             with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
-                # the tracer's own warnings (TracerWarning; DeprecationWarning: torch.jit is deprecated from
-                # torch 2.10 on) say nothing a user can act on: the graph is checked against eager below
+                # the tracer's and exporter's own warnings (TracerWarning; DeprecationWarning: torch.jit is
+                # deprecated from torch 2.10 on) say nothing a user can act on: the graph is checked below
                 warnings.simplefilter("ignore")
                 example = tuple(t.clone() for t in inputs)  # normal tensors, also under inference_mode
-                graph = torch.jit.freeze(torch.jit.trace(module, example, check_trace=False))
-                if self.optimize:
-                    graph = torch.jit.optimize_for_inference(graph)
+                if self.backend == "inductor":
+                    graph = _aot_inductor(module, example)
+                else:
+                    graph = torch.jit.freeze(torch.jit.trace(module, example, check_trace=False))
+                    if self.optimize:
+                        graph = torch.jit.optimize_for_inference(graph)
                 got, want = graph(*example), module(*example)
             ok = all(torch.allclose(g.float(), w.float(), atol=self.atol, rtol=1e-4) for g, w in zip(got, want))
-        except Exception as e:  # noqa: BLE001 — whatever the tracer cannot handle runs eagerly
+        except Exception as e:  # noqa: BLE001 — whatever the backend cannot handle runs eagerly
             self._failed.add(shapes)
-            self._warn(f"cannot trace {shapes[0]} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+            self._warn(f"cannot compile {shapes[0]} with {self.backend} "
+                       f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
             return None
         if not ok:
             self._failed.add(shapes)
-            self._warn(f"the traced {shapes[0]}'s output differs from the eager one")
+            self._warn(f"the {self.backend} graph of {shapes[0]} gives other outputs than the eager one")
             return None
         return graph
+
+
+def _aot_inductor(module: nn.Module, example: tuple):
+    """AOTInductor: the module exported for these shapes, compiled to a shared library with its weights
+    as constants (the cache's weights key rebuilds it when they change), loaded as a callable."""
+    from torch._inductor import aoti_compile_and_package, aoti_load_package
+
+    program = torch.export.export(module, example, strict=False)
+    return aoti_load_package(aoti_compile_and_package(program))
 
 
 class _Anchor(nn.Module):

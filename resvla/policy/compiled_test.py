@@ -105,7 +105,7 @@ def test_a_trace_that_fails_falls_back_to_eager_with_one_warning(monkeypatch):
 
         monkeypatch.setattr(torch.jit, "trace", broken)
         policy.compile_inference()  # a fresh cache
-        with pytest.warns(RuntimeWarning, match="cannot trace integrate.*the tracer gave up"):
+        with pytest.warns(RuntimeWarning, match="cannot compile integrate with trace.*the tracer gave up"):
             got = policy.sample(batch(1), nfe=2, generator=torch.Generator().manual_seed(0))
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # the same reason warns once
@@ -120,3 +120,32 @@ def test_without_state():
         warnings.simplefilter("error")
         a, c = both(policy, batch(2, state_dim=0), 3)
     torch.testing.assert_close(c, a, atol=1e-5, rtol=1e-5)
+
+
+def test_inductor_backend_gives_the_eager_chunks_and_rebuilds_when_the_weights_change():
+    """AOTInductor (a C++ build per graph: the slowest test here): the integration and the anchor
+    compiled, outputs as eager's; weights changed in place rebuild the graphs."""
+    policy = make("resvla", "release", {})
+    b = batch(2, seed=2)
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback: the compiled path really ran
+        eager = policy.sample(b, nfe=1, generator=torch.Generator().manual_seed(7))
+        policy.compile_inference(backend="inductor")
+        got = policy.sample(b, nfe=1, generator=torch.Generator().manual_seed(7))
+        assert {k[0] for k in policy._compiled._graphs} == {"integrate", "anchor"}
+        torch.testing.assert_close(got, eager, atol=1e-5, rtol=1e-5)
+        for p in policy.expert.parameters():
+            p.mul_(1.5)
+        after = policy.sample(b, nfe=1, generator=torch.Generator().manual_seed(7))
+        policy.compile_inference(False)
+        want = policy.sample(b, nfe=1, generator=torch.Generator().manual_seed(7))
+    assert not torch.allclose(after, got)
+    torch.testing.assert_close(after, want, atol=1e-5, rtol=1e-5)
+
+
+def test_unknown_backend_or_option_is_refused():
+    policy = make("pi0", None, {})
+    with pytest.raises(ValueError, match="trace, inductor"):
+        policy.compile_inference(backend="tensorrt")
+    with pytest.raises(ValueError, match="trace"):
+        policy.compile_inference(backend="inductor", optimize=True)

@@ -171,9 +171,10 @@ class Policy(nn.Module):
 
     def compile_inference(self, enabled: bool = True, **options) -> Policy:
         """Turn the compiled inference path on (or off with `enabled=False`): `sample` then runs the
-        flow expert's whole integration and the anchor as traced, frozen graphs, one per shape
+        flow expert's whole integration and the anchor as compiled graphs, one per shape
         (policy/compiled.py), and falls back to the eager path, with a warning, where they cannot run.
-        Off by default. `options`: CompiledInference's (atol, optimize). Returns the policy."""
+        Off by default. `options`: CompiledInference's (backend "trace" or "inductor", atol, optimize).
+        Returns the policy."""
         if enabled:
             from resvla.policy.compiled import CompiledInference
 

@@ -51,6 +51,7 @@ import resvla
 from resvla.common.digest import short_digest
 from resvla.common.images import resize_like_policy
 from resvla.errors import UserError
+from resvla.policy import COMPILE_BACKENDS
 from resvla.policy.batch import STATE, TASK
 from resvla.policy.hub import local_path
 from resvla.policy.policy import WEIGHTS_FILE, Policy
@@ -621,10 +622,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="let the checkpoint load the backbone model its config.json names (a Qwen-VL "
                              "directory or hub id); off by default, as a downloaded checkpoint is not trusted")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--compile", action="store_true",
-                        help="run the flow expert's integration and the anchor as traced, frozen graphs, one per "
-                             "batch size and shape (Policy.compile_inference, docs/speed.md); the eager path, with "
-                             "a warning, where they cannot be traced. Off by default")
+    parser.add_argument("--compile", nargs="?", const="trace", default=None, choices=COMPILE_BACKENDS,
+                        help="run the flow expert's integration and the anchor as compiled graphs, one per batch "
+                             "size and shape (Policy.compile_inference, docs/speed.md): trace (torch.jit, the "
+                             "default of --compile; ≈0.1–1 s a shape) or inductor (AOTInductor, C++: ≈2× faster "
+                             "at batch 1, ≈10–40 s a shape, built at a shape's first request); the eager path, "
+                             "with a warning, where they cannot be built. Off by default")
 
 
 def _address(connection: ServerConnection) -> str:
@@ -652,8 +655,8 @@ def run(args) -> int:
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port must be in [0, 65535], got {args.port}")
     policy = Policy.from_pretrained(args.policy, map_location=args.device, allow_backbone=args.allow_backbone or None)
-    if getattr(args, "compile", False):
-        policy.compile_inference()
+    if getattr(args, "compile", None):
+        policy.compile_inference(backend=args.compile)
     directory = local_path(args.policy).resolve()  # a folder, or a hub id's cached snapshot
     # The id `resvla eval --policy` gives the same checkpoint, so local and served results pair up.
     policy_id = f"{directory.name}@{short_digest(directory / WEIGHTS_FILE)}"
