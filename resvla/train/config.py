@@ -81,7 +81,7 @@ class TrainConfig:
     num_workers: int = 2  # data-loader worker processes per training process
     seed: int = 0
     augment: bool | None = None  # random ±4 px image shifts; None: on, unless frozen features are cached
-    precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast on a CUDA GPU that has it
+    precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast on a CUDA GPU that has it; bf16 also on a bf16 CPU
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: CUDA when there is a GPU; a process's GPU is its LOCAL_RANK
     grad_accum: int = 1  # micro-batches per optimizer step: each process runs batch_size / (processes · grad_accum)
     compile: bool = False  # torch.compile the flow expert and the intent anchor (in place: same state-dict keys)

@@ -365,6 +365,16 @@ def _env_flag(name: str) -> bool:
     return os.environ.get(name, "false").lower() == "true"
 
 
+def _allow_precision(mixed_precision: str) -> None:
+    """accelerate keeps one AcceleratorState per process and refuses a second Accelerator with another
+    precision; a single process that trains again (a notebook, a study's next arm) may ask for one."""
+    from accelerate.state import AcceleratorState
+
+    held = AcceleratorState._shared_state.get("_mixed_precision")
+    if held is not None and held != mixed_precision and int(os.environ.get("WORLD_SIZE", "1")) == 1:
+        AcceleratorState._reset_state()
+
+
 def _make_accelerator(cfg: tc.TrainConfig):
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs, InitProcessGroupKwargs
@@ -372,8 +382,13 @@ def _make_accelerator(cfg: tc.TrainConfig):
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise UserError("device=cuda, but this torch sees no CUDA GPU (torch.cuda.is_available() is False)")
     cuda = torch.cuda.is_available() and cfg.device != "cpu"
-    if cfg.precision == "bf16" and not (cuda and torch.cuda.is_bf16_supported()):
-        raise UserError("precision=bf16 needs a CUDA GPU with bf16; use precision=auto or fp32")
+    if cfg.precision == "bf16" and cuda and not torch.cuda.is_bf16_supported():
+        raise UserError("precision=bf16: this CUDA GPU has no bf16; use precision=auto or fp32")
+    if cfg.precision == "bf16" and not cuda and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        raise UserError("precision=bf16 on CPU needs bf16 instructions (AVX512-BF16 or AMX), which this CPU lacks; "
+                        "use precision=auto or fp32")
+    # auto stays fp32 on CPU: on a 2-core AVX512-BF16 CPU (no AMX) bf16 autocast made the default network's
+    # step 1.07x faster but the quickstart network's 1.8x slower (casts around many small ops; docs/speed.md)
     bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cuda and torch.cuda.is_bf16_supported())
     if _env_flag("ACCELERATE_USE_DEEPSPEED") and not cuda:
         raise UserError("the DeepSpeed config needs CUDA GPUs (accelerate only selects DeepSpeed on CUDA); "
@@ -381,6 +396,7 @@ def _make_accelerator(cfg: tc.TrainConfig):
     fsdp_plugin = None
     if _env_flag("ACCELERATE_USE_FSDP") and not cuda:
         fsdp_plugin = _cpu_fsdp_plugin()
+    _allow_precision("bf16" if bf16 else "no")
     # cpu=True on a machine without a GPU: otherwise accelerate would not form a gloo group.
     acc = Accelerator(cpu=not cuda, mixed_precision="bf16" if bf16 else "no", fsdp_plugin=fsdp_plugin,
                       gradient_accumulation_steps=cfg.grad_accum,

@@ -658,6 +658,20 @@ def test_engine_options_are_used_or_refused(dataset, tmp_path):
     assert trainer.accelerator.device.type == "cpu" and trainer.engine == "single"
 
 
+@pytest.mark.skipif(not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="this CPU has no bf16 instructions")
+def test_bf16_on_a_bf16_cpu_trains_under_autocast(dataset, tmp_path):
+    """precision=bf16 on CPU: accelerate's bf16 autocast, so the losses are close to fp32's but not equal."""
+    a = Trainer(config(dataset, tmp_path / "a", "checkpoint_every=0", "device=cpu", steps=2), progress=False)
+    a.fit()
+    b = Trainer(config(dataset, tmp_path / "b", "checkpoint_every=0", "device=cpu", "precision=bf16", steps=2),
+                progress=False)
+    assert b.accelerator.mixed_precision == "bf16"
+    b.fit()
+    la, lb = _losses(tmp_path / "a"), _losses(tmp_path / "b")
+    assert np.all(np.isfinite(lb)) and not np.array_equal(la, lb)
+    np.testing.assert_allclose(lb, la, rtol=0.05)
+
+
 @pytest.mark.slow
 def test_compile_trains_to_the_same_losses(dataset, tmp_path):
     """compile=true (inductor on CPU: needs a C compiler) compiles the expert and anchor in place."""
