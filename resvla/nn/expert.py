@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from resvla.nn.layers import Block, key_bias, sinusoidal_embedding
+from resvla.nn.layers import Block, key_bias, sinusoidal_embedding, weights_key
 
 
 def euler_grid(nfe: int, dtype=torch.float32, device=None) -> torch.Tensor:
@@ -64,15 +64,16 @@ class FlowExpert(nn.Module):
         c = self.time_mlp(sinusoidal_embedding(t, self.width).to(dtype))
         return [block.modulate(c) for block in self.flow_blocks()]
 
-    def _time_weights_key(self) -> tuple:
-        params = [*self.time_mlp.parameters(), *(p for b in self.flow_blocks() for p in b.modulation.parameters())]
-        return tuple((p.data_ptr(), p._version) for p in params)
+    def _time_weights_key(self) -> tuple | None:
+        return weights_key([*self.time_mlp.parameters(),
+                            *(p for b in self.flow_blocks() for p in b.modulation.parameters())])
 
     def grid_modulation(self, nfe: int, dtype, device) -> dict[float, list[tuple[torch.Tensor, ...]]]:
         """time → per-block modulation for the Euler grid of `nfe` steps, in one batched pass. Without
         autograd it is cached across chunks until a weight changes (in place or replaced)."""
-        cache = not torch.is_grad_enabled()  # no_grad and inference_mode: nothing to backpropagate
-        key, wkey = (nfe, dtype, str(device)), self._time_weights_key() if cache else None
+        # no_grad and inference_mode: nothing to backpropagate; weights without a key: not cacheable
+        key, wkey = (nfe, dtype, str(device)), None if torch.is_grad_enabled() else self._time_weights_key()
+        cache = wkey is not None
         if cache:
             hit = self._grid_cache.get(key)
             if hit is not None and hit[0] == wkey:

@@ -25,6 +25,15 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, ma
     return torch.cat([angle.sin(), angle.cos()], dim=-1).to(t.dtype if t.is_floating_point() else torch.float32)
 
 
+def weights_key(params) -> tuple | None:
+    """A key that changes when any of `params` changes in place (an optimizer step, load_state_dict) or
+    moves (`.to`), for caches of what the weights compute; None for inference tensors (a module built or
+    loaded under torch.inference_mode), which keep no version counter: nothing about them may be cached."""
+    if any(p.is_inference() for p in params):
+        return None
+    return tuple((p.data_ptr(), p._version) for p in params)
+
+
 def key_bias(mask: torch.Tensor | None, dtype: torch.dtype = torch.float32) -> torch.Tensor | None:
     """(B, N) bool, True where a key is valid → the additive (B, 1, 1, N) mask attention takes
     (0 or −inf, as nn.MultiheadAttention builds from a key_padding_mask); None when no mask."""

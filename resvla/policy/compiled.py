@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from resvla.nn.expert import ExpertContext, euler_grid
+from resvla.nn.layers import weights_key
 from resvla.policy import COMPILE_BACKENDS
 
 CACHE_SIZE = 32  # graphs kept (least recently used dropped): context lengths × batch sizes × NFEs in use
@@ -154,17 +155,21 @@ class CompiledInference:
         return (*got, None) if state is None else got
 
     # ---- the cache ---------------------------------------------------------------------------------
-    def _weights_key(self, module: nn.Module) -> tuple:
+    def _weights_key(self, module: nn.Module) -> tuple | None:
         """Changes when a weight changes in place (an optimizer step, load_state_dict) or moves (`.to`)."""
         params = self._params.get(id(module))
         if params is None:
             params = self._params[id(module)] = list(module.parameters())
-        return tuple((p.data_ptr(), p._version) for p in params)
+        return weights_key(params)
 
     def _run(self, shapes: tuple, make, inputs: tuple, weights: nn.Module | None = None):
         if shapes in self._failed:
             return None
         wkey = self._weights_key(weights if weights is not None else self.expert)
+        if wkey is None:  # a graph holds the weights as constants: it could go stale without notice
+            self._warn("the policy's weights are inference tensors (built or loaded under torch.inference_mode), "
+                       "whose changes cannot be seen; build or load it outside inference_mode to compile")
+            return None
         hit = self._graphs.get(shapes)
         if hit is not None and hit[0] == wkey:
             self._graphs.move_to_end(shapes)

@@ -114,6 +114,21 @@ def test_a_trace_that_fails_falls_back_to_eager_with_one_warning(monkeypatch):
     torch.testing.assert_close(again, want)
 
 
+def test_a_policy_built_under_inference_mode_samples_eagerly_with_one_warning():
+    """Inference tensors keep no version counter: no cache may key on them, so nothing is compiled or
+    cached, and the chunks are those of the same policy built normally."""
+    want = make("resvla", "paper", {}).sample(batch(2), nfe=4, generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        policy = make("resvla", "paper", {}).compile_inference()
+        assert all(p.is_inference() for p in policy.parameters())
+        with pytest.warns(RuntimeWarning, match="inference tensors"):
+            got = policy.sample(batch(2), nfe=4, generator=torch.Generator().manual_seed(0))
+        again = policy.sample(batch(2), nfe=4, generator=torch.Generator().manual_seed(0))
+    assert not policy._compiled._graphs and not policy.expert._grid_cache
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(again, want)
+
+
 def test_without_state():
     policy = make("resvla", "paper", {}, state_dim=0)
     with torch.no_grad(), warnings.catch_warnings():
