@@ -35,6 +35,7 @@ from resvla.common.tables import markdown_table, number
 from resvla.data.chunks import ChunkDataset
 from resvla.data.format import DatasetWriter
 from resvla.errors import UserError
+from resvla.policy import COMPILE_BACKENDS
 from resvla.policy.policy import Policy
 from resvla.train import config as tc
 from resvla.train.trainer import policy_features
@@ -396,14 +397,12 @@ def _fractions(text: str) -> list[float]:
 
 
 def _backends(text: str) -> list[str]:
-    from resvla.policy.compiled import BACKENDS
-
     values = [x.strip() for x in text.split(",") if x.strip()]
     if "=" in text:  # `--compile policy.hidden=64`: the optional value took an override
-        raise argparse.ArgumentTypeError(f"expected a comma list of {', '.join(BACKENDS)}, got the override "
+        raise argparse.ArgumentTypeError(f"expected a comma list of {', '.join(COMPILE_BACKENDS)}, got the override "
                                          f"{text!r}: write the backend (--compile trace {text}) or the overrides first")
-    if not values or any(v not in BACKENDS for v in values):
-        raise argparse.ArgumentTypeError(f"expected a comma list of {', '.join(BACKENDS)}, got {text!r}")
+    if not values or any(v not in COMPILE_BACKENDS for v in values):
+        raise argparse.ArgumentTypeError(f"expected a comma list of {', '.join(COMPILE_BACKENDS)}, got {text!r}")
     return list(dict.fromkeys(values))
 
 

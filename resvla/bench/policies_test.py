@@ -93,6 +93,19 @@ def test_compile_adds_interleaved_compiled_arms_for_latency_only(tmp_path):
     assert "| resvla-paper+trace |" in bench.markdown(result)
 
 
+@pytest.mark.slow
+def test_train_compile_adds_a_compiled_training_arm(tmp_path):
+    """torch.compile of the heads (inductor: a C++ build, ≈30 s): its own row, the eager arm's FLOPs."""
+    result = bench.run_bench(nfes=[1], batches=[1], repeats=1, warmup=0, train_batch=4, train_window=2,
+                             train_windows=1, overrides=TINY, arms=(("pi0", "default"),), progress=False,
+                             train_compile=True, work=tmp_path)
+    rows = {r["policy"]: r for r in result["train"]}
+    assert set(rows) == {"pi0", "pi0+compile"} and result["train_compile"] is True
+    assert rows["pi0+compile"]["compiled"] and not rows["pi0"]["compiled"]
+    assert rows["pi0+compile"]["flops"] == rows["pi0"]["flops"] > 0 and rows["pi0+compile"]["step_ms"] > 0
+    assert "| pi0+compile |" in bench.markdown(result)
+
+
 def test_compile_backends_are_checked_on_the_command_line():
     assert bench._backends("inductor,trace,inductor") == ["inductor", "trace"]
     for bad in ("", "tensorrt", "trace,jit", "policy.hidden=64"):

@@ -388,7 +388,7 @@ def _make_accelerator(cfg: tc.TrainConfig):
         raise UserError("precision=bf16 on CPU needs bf16 instructions (AVX512-BF16 or AMX), which this CPU lacks; "
                         "use precision=auto or fp32")
     # auto stays fp32 on CPU: on a 2-core AVX512-BF16 CPU (no AMX) bf16 autocast made the default network's
-    # step 1.07x faster but the quickstart network's 1.8x slower (casts around many small ops; docs/speed.md)
+    # step 1.09-1.13x faster but the quickstart network's 1.6-1.8x slower (casts around small ops; docs/speed.md)
     bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cuda and torch.cuda.is_bf16_supported())
     if _env_flag("ACCELERATE_USE_DEEPSPEED") and not cuda:
         raise UserError("the DeepSpeed config needs CUDA GPUs (accelerate only selects DeepSpeed on CUDA); "
