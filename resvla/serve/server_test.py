@@ -349,10 +349,24 @@ def test_sixty_four_idle_clients_then_a_real_one_is_served(policy):
         time.sleep(0.6)  # they are idle now: a newcomer may take one's place
         client = WebsocketClientPolicy(s.url)
         assert client.infer(observation(np.random.default_rng(9)))["actions"].shape == (16, 4)
-        evicted = [ws for ws in idle if _closed_with(ws) == 1013]
-        assert len(evicted) == 1 and s.server.clients == 64
+        codes = _close_codes(idle)
+        assert list(codes.values()) == [1013] and s.server.clients == 64
         for ws in idle:
             ws.close()
+
+
+def _close_codes(sockets, deadline_s: float = 3.0) -> dict[int, int]:
+    """index → close code of the sockets the server closed: polled together until one has closed (or the
+    deadline passes), then each of the rest once more, where a second close would show by now. (Waiting
+    for each in turn spent 2 s on every socket left open: 2 minutes for 64.)"""
+    codes: dict[int, int] = {}
+    end = time.monotonic() + deadline_s
+    while not codes and time.monotonic() < end:
+        codes = {i: c for i, ws in enumerate(sockets) if (c := _closed_with(ws, wait=0.01)) is not None}
+    for i, ws in enumerate(sockets):
+        if i not in codes and (c := _closed_with(ws, wait=0.05)) is not None:
+            codes[i] = c
+    return codes
 
 
 def _closed_with(ws, wait: float = 2.0) -> int | None:
