@@ -40,6 +40,6 @@ def weights_id(checkpoint_dir: str | Path, weights_file: str = "model.safetensor
     """The policy id of a checkpoint, "NAME@DIGEST": the folder that really holds its weights file (through
     symlinks, so a run directory and its `checkpoints/last` give their step, `000020@…`) and 12 hex digits
     of the file. `resvla eval` records it and `resvla serve` announces it, so the two name one checkpoint
-    alike; resumes compare the digest alone (`resvla.eval.evaluate.weights_key`)."""
+    alike; resumes compare the digest alone (`resvla.eval.plan.weights_key`)."""
     path = (Path(checkpoint_dir) / weights_file).resolve()
     return f"{path.parent.name}@{short_digest(path)}"

@@ -224,10 +224,12 @@ def test_resvla_eval_through_the_adapter(tmp_path):
     stand-in and records the adapter's policy id."""
     from resvla.common.jsonl import read_jsonl
     from resvla.eval.evaluate import evaluate
+    from resvla.eval.options import EnvOptions, RunOptions
 
     chunks = ls.LeRobotChunks(StandInPolicy(), preprocess, lambda a: torch.tanh(postprocess(a)))
     with running(chunks, metadata(chunks)) as url:
-        summary = evaluate(url, "reach-v3", 2, workers=1, out_dir=tmp_path, max_episode_steps=8, progress=False)
+        summary = evaluate(url, "reach-v3", 2, env=EnvOptions(max_episode_steps=8),
+                           run=RunOptions(workers=1, out_dir=tmp_path, progress=False))
     records = read_jsonl(tmp_path / "episodes.jsonl")
     assert [(r["episode"], r["steps"], r["policy_calls"]) for r in records] == [(0, 8, 2), (1, 8, 2)]
     assert {r["policy"] for r in records} == {"lerobot:stand-in@0123456789ab"}

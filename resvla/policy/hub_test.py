@@ -109,7 +109,7 @@ def test_every_command_resolves_a_hub_id_the_same_way(offline, tmp_path, capsys)
     not cached."""
     from resvla.data.reader import read_dataset
     from resvla.data.writer_test import write_tiny
-    from resvla.eval.evaluate import resolve_policy
+    from resvla.eval.resolve import resolve_policy
     from resvla.policy.lookup import resolve_policy_dir
 
     tiny().save_pretrained(tmp_path / "ckpt")

@@ -276,7 +276,7 @@ def _run_dir(tmp_path: Path, policy) -> Path:
 
 
 def test_cli_serves_a_checkpoint(tmp_path, policy):
-    from resvla.eval.evaluate import resolve_policy
+    from resvla.eval.resolve import resolve_policy
 
     run = _run_dir(tmp_path, policy)  # served by its run directory: the id names the step, as eval's does
     port = _free_port()

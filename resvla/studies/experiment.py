@@ -41,8 +41,10 @@ from resvla.common.tables import markdown_table
 from resvla.config import apply_overrides, from_dict, to_dict
 from resvla.data.chunks import ChunkDataset
 from resvla.errors import UserError
-from resvla.eval.evaluate import EPISODES_FILE, evaluate, load_records
+from resvla.eval.evaluate import evaluate
 from resvla.eval.metrics import wilson_interval
+from resvla.eval.options import EnvOptions, RunOptions
+from resvla.eval.plan import EPISODES_FILE, load_records
 from resvla.policy.policy import Policy
 from resvla.policy.variants import VARIANTS
 from resvla.studies.jobs import Job, Stages, child_output, format_seconds, run_jobs
@@ -276,8 +278,8 @@ def _eval_child(policy_dir: str, suite: str, episodes: int, nfe: int | None, out
     torch.set_num_threads(1)
     child_output(log_path)
     try:
-        evaluate(policy_dir, suite, episodes, nfe=nfe, workers=1, out_dir=out_dir, progress=False,
-                 max_episode_steps=max_episode_steps)
+        evaluate(policy_dir, suite, episodes, nfe=nfe, env=EnvOptions(max_episode_steps=max_episode_steps),
+                 run=RunOptions(workers=1, out_dir=out_dir, progress=False))
     except UserError as e:
         print(f"error: {e}", flush=True)
         sys.exit(2)
@@ -384,8 +386,9 @@ def collect_results(study: Study, out: Path, dataset: Path) -> list[dict]:
                 policy_dir = ckpt.resolve_policy_dir(run_dir(out, arm, seed))
                 # Every episode is on disk already: this only reads and summarizes them.
                 summaries.append(evaluate(str(policy_dir), study.suite, study.final_episodes, nfe=nfe,
-                                          workers=1, out_dir=eval_dir(out, arm, seed, nfe), progress=False,
-                                          max_episode_steps=study.max_episode_steps))
+                                          env=EnvOptions(max_episode_steps=study.max_episode_steps),
+                                          run=RunOptions(workers=1, out_dir=eval_dir(out, arm, seed, nfe),
+                                                         progress=False)))
                 latencies.append(chunk_latency(policy_dir, dataset, nfe))
             used_nfe = nfe if nfe is not None else _default_nfe(policy_dir)
             rows.append({"arm": arm, "label": ARMS[arm].label, "variant": ARMS[arm].variant,

@@ -25,6 +25,7 @@ the rendered frames): those cells are not run and read "n/a (policy reads no ima
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -32,6 +33,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from resvla.errors import UserError
+from resvla.eval.options import EnvOptions, RunOptions
 
 BASELINE = "none"
 # Axes that change only what the cameras see (resvla.envs.perturb: model camera, lights, materials, the frame).
@@ -105,7 +107,7 @@ def policy_reads_images(policy) -> bool | None:
         return False
     config = getattr(policy, "config", None)
     if config is None and isinstance(policy, (str, Path)):
-        from resvla.eval.evaluate import resolve_policy
+        from resvla.eval.resolve import resolve_policy
 
         try:
             resolved = resolve_policy(str(policy))
@@ -159,13 +161,10 @@ def image_only(spec: str) -> bool:
 
 
 def _evaluate_condition(evaluate: Callable, policy: str, suite: str, episodes: int, spec: str, out: Path,
-                        instructions: str | None, kwargs: dict) -> dict:
-    extra = {}
-    if spec:
-        extra["perturb"] = spec
-        if instructions is not None and spec.startswith("language="):
-            extra["perturb_instructions"] = instructions
-    return evaluate(policy, suite, episodes, out_dir=out, **extra, **kwargs)
+                        instructions: str | None, nfe: int | None, env: EnvOptions, run: RunOptions) -> dict:
+    language = instructions is not None and spec.startswith("language=")
+    env = dataclasses.replace(env, perturb=spec or None, perturb_instructions=instructions if language else None)
+    return evaluate(policy, suite, episodes, nfe=nfe, env=env, run=dataclasses.replace(run, out_dir=out))
 
 
 def _condition_result(summary: dict, tasks: Sequence[str], ran: Sequence[str] | None = None) -> dict:
@@ -186,12 +185,15 @@ def _condition_result(summary: dict, tasks: Sequence[str], ran: Sequence[str] | 
 
 def run_study(policies: Sequence[str], suite: str, episodes_per_task: int, conds: Sequence[tuple[str, str]],
               out: Path, instructions: str | None = None, evaluate: Callable | None = None,
-              reads_images: Callable | None = None, pro: Sequence[str] = (), **eval_kwargs) -> dict:
+              reads_images: Callable | None = None, pro: Sequence[str] = (), nfe: int | None = None,
+              env: EnvOptions | None = None, run: RunOptions | None = None) -> dict:
     """Evaluate every policy under every condition, then on each LIBERO-PRO suite of `pro` (unperturbed,
     one column each); returns (and writes) the results. Image-only conditions of a policy that reads no
     image (`reads_images(policy)` False; default `policy_reads_images`) are recorded as {"na": NO_IMAGE},
-    not run."""
+    not run. Each condition is `env` with its perturbation, run by `run` into its own output directory."""
     from resvla.envs import get_suite
+
+    env, run = env or EnvOptions(), run or RunOptions()
 
     if evaluate is None:
         from resvla.eval.evaluate import evaluate
@@ -203,7 +205,7 @@ def run_study(policies: Sequence[str], suite: str, episodes_per_task: int, conds
     out.mkdir(parents=True, exist_ok=True)
     results: dict = {
         "suite": suite, "tasks": tasks, "episodes_per_task": episodes_per_task,
-        "seed_offset": eval_kwargs.get("seed_offset", 0), "render": eval_kwargs.get("render", "protocol"),
+        "seed_offset": env.seed_offset, "render": env.render,
         "instructions": instructions,
         "conditions": [label for label, _ in conds] + list(pro), "specs": {**dict(conds), **dict.fromkeys(pro, "")},
         "pro_suites": list(pro), "policies": dict(zip(labels, map(str, policies))), "results": {},
@@ -221,13 +223,13 @@ def run_study(policies: Sequence[str], suite: str, episodes_per_task: int, conds
                 continue
             print(f"robustness: {label} · {cond}", file=sys.stderr, flush=True)
             summary = _evaluate_condition(evaluate, policy, suite, episodes_per_task, spec,
-                                          out / _slug(label) / _slug(cond), instructions, eval_kwargs)
+                                          out / _slug(label) / _slug(cond), instructions, nfe, env, run)
             results["results"][label][cond] = _condition_result(summary, tasks)
             (out / RESULTS_FILE).write_text(json.dumps(add_drops(results), indent=2) + "\n")
         for name in pro:  # LIBERO-PRO: the suite itself is the perturbation
             print(f"robustness: {label} · {name}", file=sys.stderr, flush=True)
-            summary = evaluate(policy, name, episodes_per_task, out_dir=out / _slug(label) / _slug(name),
-                               **eval_kwargs)
+            summary = evaluate(policy, name, episodes_per_task, nfe=nfe, env=env,
+                               run=dataclasses.replace(run, out_dir=out / _slug(label) / _slug(name)))
             results["results"][label][name] = _condition_result(summary, tasks, pro_tasks[name])
             (out / RESULTS_FILE).write_text(json.dumps(add_drops(results), indent=2) + "\n")
     results = add_drops(results)
@@ -425,10 +427,11 @@ def run(args: argparse.Namespace) -> int:
                             f"{', '.join(missing[:3])}{', …' if len(missing) > 3 else ''}")
     out = Path(args.out) if args.out else Path("runs") / "robustness" / _slug(args.suite)
     results = run_study(args.policy, args.suite, args.episodes_per_task, conds, out,
-                        instructions=args.instructions, pro=pro, nfe=args.nfe, workers=args.workers,
-                        envs_per_worker=args.envs_per_worker, seed_offset=args.seed_offset,
-                        max_episode_steps=args.max_steps, device=args.device, render=args.render,
-                        progress=not args.no_progress)
+                        instructions=args.instructions, pro=pro, nfe=args.nfe,
+                        env=EnvOptions(seed_offset=args.seed_offset, max_episode_steps=args.max_steps,
+                                       render=args.render),
+                        run=RunOptions(workers=args.workers, envs_per_worker=args.envs_per_worker,
+                                       device=args.device, progress=not args.no_progress))
     print(table_markdown(results))
     print(f"results: {out / TABLE_FILE}  ·  {out / RESULTS_FILE}  ·  {out / PLOT_FILE}", file=sys.stderr)
     return 0

@@ -7,6 +7,7 @@ import pytest
 
 from resvla.errors import UserError
 from resvla.eval.metrics import rate_summary
+from resvla.eval.options import EnvOptions, RunOptions
 from resvla.studies import robustness as rb
 
 TASKS = ["reach-v3", "push-v3"]
@@ -14,10 +15,10 @@ TASKS = ["reach-v3", "push-v3"]
 
 def fake_evaluate(calls, rates):
     """An `evaluate` whose success rate depends on (policy, perturb spec) only."""
-    def evaluate(policy, suite, episodes, *, out_dir, perturb=None, perturb_instructions=None, **kwargs):
-        calls.append({"policy": policy, "perturb": perturb, "out": out_dir, "instructions": perturb_instructions,
-                      **kwargs})
-        k = round(rates[(policy, perturb or "")] * episodes)
+    def evaluate(policy, suite, episodes, *, nfe=None, env, run):
+        calls.append({"policy": policy, "perturb": env.perturb, "out": run.out_dir,
+                      "instructions": env.perturb_instructions, "env": env, "run": run})
+        k = round(rates[(policy, env.perturb or "")] * episodes)
         per_task = {t: {**rate_summary(k, episodes), "mean_steps": 10.0} for t in TASKS}
         return {"policy": f"{policy}@x", "overall": rate_summary(k * len(TASKS), episodes * len(TASKS)),
                 "success_rate": k / episodes, "per_task": per_task, "policy_path": policy}
@@ -46,12 +47,12 @@ def test_study_runs_baseline_and_axes_on_the_same_seeds_and_writes_table_json_pl
              ("runs/pi0", ""): 0.7, ("runs/pi0", "camera=3"): 0.2, ("runs/pi0", "light=3"): 0.7}
     conds = rb.conditions("camera,light")
     results = rb.run_study(["runs/resvla", "runs/pi0"], "reach-v3,push-v3", 10, conds, tmp_path,
-                           evaluate=fake_evaluate(calls, rates), reads_images=lambda p: True, seed_offset=3,
-                           workers=1)
+                           evaluate=fake_evaluate(calls, rates), reads_images=lambda p: True,
+                           env=EnvOptions(seed_offset=3), run=RunOptions(workers=1))
     assert [(c["policy"], c["perturb"]) for c in calls] == [
         ("runs/resvla", None), ("runs/resvla", "light=3"), ("runs/resvla", "camera=3"),
         ("runs/pi0", None), ("runs/pi0", "light=3"), ("runs/pi0", "camera=3")]
-    assert all(c["seed_offset"] == 3 for c in calls)  # one seed set for every condition and policy
+    assert all(c["env"].seed_offset == 3 and c["run"].workers == 1 for c in calls)  # one seed set for all
     assert len({str(c["out"]) for c in calls}) == 6
     r = results["results"]["resvla"]["camera=3"]
     assert r["drop"]["delta"] == pytest.approx(-0.4) and r["drop"]["ci_low"] < -0.4 < r["drop"]["ci_high"]
@@ -139,8 +140,8 @@ def test_libero_pro_suites_are_columns_of_their_own(tmp_path):
 
     calls = []
 
-    def evaluate(policy, suite, episodes, *, out_dir, perturb=None, **kwargs):
-        calls.append((suite, perturb))
+    def evaluate(policy, suite, episodes, *, nfe=None, env, run):
+        calls.append((suite, env.perturb))
         tasks = get_suite(suite)
         k = {"libero_spatial": 2, "libero_spatial_swap": 1}.get(suite, 0)  # successes per task
         per_task = {t: {**rate_summary(k if i == 0 else 2, episodes), "mean_steps": 1.0} for i, t in enumerate(tasks)}

@@ -33,6 +33,7 @@ from resvla.common.jsonl import read_jsonl
 from resvla.common.tables import markdown_table, rate_cell
 from resvla.eval.evaluate import evaluate
 from resvla.eval.metrics import wilson_interval
+from resvla.eval.options import RunOptions
 from resvla.studies import experiment as ex
 from resvla.train import checkpoint as ckpt
 from resvla.train.trainer import EVAL_LOG
@@ -172,8 +173,8 @@ def final_success(run: Path, args, progress: bool) -> dict:
     """The final checkpoint on `final_episodes` evaluation seeds per task (resumable in RUN/final)."""
 
     print(f"  final evaluation of {run}: {args.final_episodes} episodes per task", flush=True)
-    s = evaluate(str(ckpt.resolve_policy_dir(run)), args.suite, args.final_episodes, workers=args.workers,
-                 out_dir=run / f"final{args.final_episodes}", progress=progress)
+    s = evaluate(str(ckpt.resolve_policy_dir(run)), args.suite, args.final_episodes,
+                 run=RunOptions(workers=args.workers, out_dir=run / f"final{args.final_episodes}", progress=progress))
     k, n = s["overall"]["successes"], s["overall"]["n"]
     lo, hi = wilson_interval(k, n)
     return {"step": args.steps, "success": k / n, "ci_low": lo, "ci_high": hi, "n": n, "nfe": s.get("nfe"),

@@ -74,12 +74,13 @@ def test_pro_suites_evaluate_by_name_under_their_base_protocol(tmp_path):
     import json
 
     from resvla.eval.evaluate import evaluate
+    from resvla.eval.options import EnvOptions, RunOptions
 
     tasks = get_suite("libero_object_temp_x0.3")
     assert len(tasks) == 10 and tasks[0] == "libero_object_temp_x0.3/pick_up_the_alphabet_soup_and_place_it_in_the_basket"
     assert simulator_for("libero_spatial_swap").default_max_episode_steps("libero_spatial_lan/0") == 220  # the base's
-    summary = evaluate("expert", "libero_spatial_lan/1", 1, workers=1, progress=False, max_episode_steps=3,
-                       out_dir=tmp_path, seed_offset=1)  # official init state 1 of the PRO suite's own
+    summary = evaluate("expert", "libero_spatial_lan/1", 1, env=EnvOptions(max_episode_steps=3, seed_offset=1),
+                       run=RunOptions(workers=1, progress=False, out_dir=tmp_path))  # the PRO suite's own init state 1
     assert summary["tasks"] == [get_suite("libero_spatial_lan")[1]] and summary["overall"]["n"] == 1
     (record,) = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert record["instruction"] == "take black bowl next to ramekin and place on plate" and record["steps"] == 3
