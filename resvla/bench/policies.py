@@ -38,7 +38,7 @@ from resvla.errors import UserError
 from resvla.policy import COMPILE_BACKENDS
 from resvla.policy.policy import Policy
 from resvla.train import config as tc
-from resvla.train.trainer import policy_features
+from resvla.train.dataset import policy_features
 
 # (variant, preset[, anchor fraction]). With a third item the arm is the release's single stack
 # (policy.architecture=single_stack, nn/single_stack.py) with that anchor_fraction, its stack as deep as
@@ -226,7 +226,8 @@ def run_bench(dataset_root: Path | None = None, work: Path | None = None, *, ove
     torch.compile of the expert and anchor, compiled in the warm-up steps)."""
     import copy
 
-    from resvla.train.trainer import compile_heads, make_adamw
+    from resvla.train.engine import compile_heads
+    from resvla.train.optim import make_adamw
 
     torch.set_num_threads(threads)
     tmp = None

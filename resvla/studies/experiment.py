@@ -51,7 +51,8 @@ from resvla.studies.jobs import Job, Stages, child_output, format_seconds, run_j
 from resvla.studies.report import curve_table, results_table
 from resvla.train import checkpoint as ckpt
 from resvla.train import config as tc
-from resvla.train.trainer import EVAL_LOG, TRAIN_LOG, train
+from resvla.train.runlog import EVAL_LOG, TRAIN_LOG
+from resvla.train.trainer import train
 
 # Simulators (resvla.envs, and resvla.eval which steps them) are imported inside the functions that
 # use them: Meta-World and LIBERO are optional extras, and training on a dataset needs neither.
@@ -222,7 +223,7 @@ def matched_policy(cfg, reference, dataset: Path):
     """policy/match.py's `match_to` for `cfg.policy` against `reference`, both counted with the dataset's
     features (action/state dims, cameras) where the dataset exists, else with the configs' own."""
     from resvla.policy.match import match_to
-    from resvla.train.trainer import open_dataset, policy_features
+    from resvla.train.dataset import open_dataset, policy_features
 
     features = policy_features(cfg, open_dataset(cfg, ())) if Path(dataset).exists() else {}
     return match_to(cfg.policy, reference, features)

@@ -41,7 +41,7 @@ from resvla.studies import experiment as ex
 from resvla.studies.jobs import Job, format_seconds, run_jobs
 from resvla.studies.report import results_table
 from resvla.train import config as tc
-from resvla.train.trainer import TRAIN_LOG
+from resvla.train.runlog import TRAIN_LOG
 
 # ResVLA with the paper's and the released code's settings, π0-style as the paper's baseline, and π0-style
 # with its expert grown to ResVLA's trainable parameters (within 2 %), so that capacity is not what tells

@@ -36,7 +36,7 @@ from resvla.eval.metrics import wilson_interval
 from resvla.eval.options import RunOptions
 from resvla.studies import experiment as ex
 from resvla.train import checkpoint as ckpt
-from resvla.train.trainer import EVAL_LOG
+from resvla.train.runlog import EVAL_LOG
 
 # Simulators (resvla.envs, and resvla.eval which steps them) are imported inside the functions that
 # use them: Meta-World and LIBERO are optional extras, and training on a dataset needs neither.

@@ -26,7 +26,9 @@ from resvla.errors import UserError
 from resvla.policy.policy import Policy
 from resvla.train import checkpoint as ckpt
 from resvla.train import config as tc
-from resvla.train.trainer import EVAL_LOG, TRAIN_LOG, StepBatches, Trainer, WarmupCosine, param_groups, train
+from resvla.train.optim import WarmupCosine, param_groups
+from resvla.train.runlog import EVAL_LOG, TRAIN_LOG
+from resvla.train.trainer import Trainer, train
 
 torch.set_num_threads(1)
 CAM = "observation.images.cam"
@@ -91,16 +93,7 @@ def _losses(run_dir: Path) -> list[float]:
     return [r["loss"] for r in read_jsonl(run_dir / TRAIN_LOG)]
 
 
-# ---- schedule and parameter groups -------------------------------------------------------
-
-
-def test_warmup_then_cosine_to_the_floor():
-    f = WarmupCosine(warmup=10, total=110, min_ratio=0.1)
-    assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
-    assert f(10) == pytest.approx(1.0) and f(60) == pytest.approx(0.55) and f(110) == pytest.approx(0.1)
-    values = [f(s) for s in range(10, 111)]
-    assert all(a >= b for a, b in zip(values, values[1:]))
-    assert WarmupCosine(0, 100, 0.0, cosine=False)(50) == 1.0
+# ---- parameter groups -------------------------------------------------------
 
 
 def test_backbone_and_heads_get_their_own_learning_rates(dataset, tmp_path):
@@ -383,21 +376,6 @@ def test_periodic_closed_loop_eval_writes_a_curve_and_does_not_shift_training(da
     assert (tmp_path / "a" / "eval" / "000005" / "episodes.jsonl").is_file()
     for k, v in with_eval.policy.state_dict().items():
         assert torch.equal(v, without.policy.state_dict()[k]), k
-
-
-def test_batches_are_the_same_on_any_number_of_processes():
-    one = iter(StepBatches(100, 8, seed=3, start_step=0))
-    two = [iter(StepBatches(100, 8, seed=3, start_step=0, rank=r, world=2)) for r in range(2)]
-    later = iter(StepBatches(100, 8, seed=3, start_step=20))
-    batches = [next(one) for _ in range(25)]
-    for b in batches:
-        assert next(two[0]) + next(two[1]) == b
-    assert next(later) == batches[20]
-    epoch = [i for b in batches[:12] for i, _ in b]  # 100 // 8 = 12 batches per epoch: no repeats
-    assert len(set(epoch)) == 96
-    assert [i for i, _ in batches[12]] != [i for i, _ in batches[0]]  # a new permutation each epoch
-    with pytest.raises(UserError, match="divide"):
-        StepBatches(100, 9, 0, 0, rank=0, world=2)
 
 
 @pytest.mark.slow
