@@ -286,13 +286,14 @@ class Trainer:
                 policy.to(acc.device)
         if acc.is_main_process and self.eval_tasks:
             from resvla.eval.evaluate import evaluate
+            from resvla.eval.options import RunOptions
 
             cfg = self.cfg.eval
+            run = RunOptions(workers=cfg.workers, out_dir=self.run_dir / "eval" / ckpt.step_name(self.step),
+                             progress=self.progress, device=str(acc.device))
             t0 = time.perf_counter()
             with ckpt.preserved_rng():
-                summary = evaluate(policy, self.eval_tasks, cfg.episodes_per_task, nfe=cfg.nfe,
-                                   workers=cfg.workers, out_dir=self.run_dir / "eval" / ckpt.step_name(self.step),
-                                   progress=self.progress, device=str(acc.device))
+                summary = evaluate(policy, self.eval_tasks, cfg.episodes_per_task, nfe=cfg.nfe, run=run)
             self.policy.train()
             record = runlog.eval_record(self.step, summary, time.perf_counter() - t0)
             self.log.write(runlog.EVAL_LOG, record, "eval")
