@@ -39,8 +39,15 @@ Refused, with one line, at load:
     times (what LeRobot itself does at an episode's first step) and marks the policy id `+repeat-obs`,
     so those results never pair with a faithful evaluation (a policy that reads one observation is
     served as without the flag, under its plain id).
-  * Input features other than camera images (`observation.images.<camera>`) and `observation.state`
-    (`resvla eval` sends nothing else), and an action that is not one flat vector.
+  * Input features other than camera images (`observation.images.<camera>`), `observation.state` and
+    `observation.environment_state` (`resvla eval` sends nothing else), and an action that is not one
+    flat vector.
+
+Environment state. ACT and Diffusion train without a camera only on an `observation.environment_state`;
+`split_state.py` makes such a dataset from a state-only one by cutting its flat state after the robot's
+values. `resvla eval` sends that flat state as `observation.state`; a policy that reads both is served
+with the first `observation.state` values as its robot state and the rest as its environment state, the
+same cut, so it reads what it trained on (`state_dim` in the metadata is their sum).
 
 Noise. LeRobot draws its sampling noise (Diffusion's prior and DDPM steps) from torch's global RNG. A
 request with an `rng_state` (RemotePolicy sends its episode generator's) or an integer `seed` has one
@@ -76,7 +83,7 @@ log = logging.getLogger("resvla.peers.lerobot_server")
 
 SERVER = "resvla-lerobot"  # RemotePolicy accepts servers that speak the __batch__ and rng_state extensions
 BATCH, RNG_STATE, SEED = "__batch__", "rng_state", "seed"  # as in resvla/serve/server.py
-STATE, TASK, IMAGE_PREFIX = "observation.state", "task", "observation.images."
+STATE, ENV, TASK, IMAGE_PREFIX = "observation.state", "observation.environment_state", "task", "observation.images."
 MAX_ROWS = 256
 # The key map RemotePolicy reads: clients send the policy's own feature names (resvla's Meta-World names).
 KEYMAP = {"name": "lerobot", "images": None, "state": [STATE], "prompt": TASK}
@@ -194,22 +201,25 @@ def serve(policy_fn: PolicyFn, metadata: dict, host: str = "127.0.0.1", port: in
 
 
 # ---- a LeRobot policy as a policy_fn -----------------------------------------------------------
-def _features(cfg) -> tuple[dict[str, tuple[int, ...]], int, int]:
-    """The policy's camera shapes (C, H, W), state size and action size; UserError for what we cannot feed."""
-    images, state_dim = {}, 0
+def _features(cfg) -> tuple[dict[str, tuple[int, ...]], dict[str, int], int]:
+    """The policy's camera shapes (C, H, W), its flat state parts in the order a client's state is cut
+    ({observation.state: n, observation.environment_state: m}) and its action size; UserError for what we
+    cannot feed."""
+    images, parts = {}, {}
     for key, ft in (cfg.input_features or {}).items():
         kind, shape = ft.type.name, tuple(int(n) for n in ft.shape)
         if kind == "VISUAL" and key.startswith(IMAGE_PREFIX) and len(shape) == 3:
             images[key] = shape
-        elif kind == "STATE" and key == STATE and len(shape) == 1:
-            state_dim = shape[0]
+        elif (kind, key) in (("STATE", STATE), ("ENV", ENV)) and len(shape) == 1:
+            parts[key] = shape[0]
         else:
             raise UserError(f"the policy reads input feature {key!r} ({kind}, shape {list(shape)}); resvla eval "
-                            f"sends only camera images ({IMAGE_PREFIX}<camera>, C×H×W) and a flat {STATE}")
+                            f"sends only camera images ({IMAGE_PREFIX}<camera>, C×H×W) and a flat {STATE} "
+                            f"(cut into {STATE} + {ENV} for a policy that reads both)")
     action = (cfg.output_features or {}).get("action")
     if action is None or len(action.shape) != 1:
         raise UserError(f"the policy's action must be one flat vector, got {action}")
-    return images, state_dim, int(action.shape[0])
+    return images, {k: parts[k] for k in (STATE, ENV) if k in parts}, int(action.shape[0])
 
 
 def history_length(cfg, repeat_obs: bool) -> int | None:
@@ -237,9 +247,10 @@ class LeRobotChunks:
         if getattr(cfg, "temporal_ensemble_coeff", None) is not None:
             raise UserError("ACT with temporal ensembling re-plans every step and averages chunks, which needs "
                             "per-episode state on the server; set temporal_ensemble_coeff to null")
-        self.images, self.state_dim, self.action_dim = _features(cfg)
+        self.images, self.state_parts, self.action_dim = _features(cfg)
+        self.state_dim = sum(self.state_parts.values())
         if not self.images and not self.state_dim:
-            raise UserError("the policy reads neither a camera nor observation.state")
+            raise UserError("the policy reads neither a camera nor a state")
         self.history = history_length(cfg, repeat_obs)
         # Whether the observation is really repeated: --repeat-obs changes nothing for a policy that reads one
         # (ACT), whose results then still pair with a faithful evaluation's.
@@ -266,8 +277,9 @@ class LeRobotChunks:
         batch: dict = {}
         for key, shape in self.images.items():
             batch[key] = torch.stack([_image(row.get(key), key, shape) for row in rows])
-        if self.state_dim:
-            batch[STATE] = torch.stack([_state(row.get(STATE), self.state_dim) for row in rows])
+        if self.state_dim:  # the client's flat state, cut as split_state.py cut the dataset's
+            flat = torch.stack([_state(row.get(STATE), self.state_dim) for row in rows])
+            batch.update(zip(self.state_parts, flat.split(list(self.state_parts.values()), dim=1), strict=True))
         tasks = [row.get(TASK, "") for row in rows]
         tasks = [t.decode("utf-8", "replace") if isinstance(t, bytes) else t for t in tasks]
         if not all(isinstance(t, str) for t in tasks):
@@ -278,7 +290,7 @@ class LeRobotChunks:
     def __call__(self, rows: list[dict], generator: torch.Generator | None = None) -> np.ndarray:
         batch = self.preprocessor(self.batch(rows))
         if self.history is not None:  # (B, ...) → (B, n_obs_steps, ...), the current observation repeated
-            for key in (*self.images, *([STATE] if self.state_dim else [])):
+            for key in (*self.images, *self.state_parts):
                 batch[key] = batch[key].unsqueeze(1).expand(-1, self.history, *batch[key].shape[1:])
         if generator is not None:
             torch.manual_seed(int(torch.randint(0, 2**63 - 1, (1,), generator=generator)))

@@ -171,13 +171,30 @@ def test_openpi_requests_and_mistakes():
 def test_what_cannot_be_served_is_refused_at_load():
     with pytest.raises(UserError, match="temporal ensembling"):
         ls.LeRobotChunks(StandInPolicy(StandInConfig(temporal_ensemble_coeff=0.01)), preprocess, postprocess)
-    env_state = StandInConfig()
-    env_state.input_features["observation.environment_state"] = Feature(FeatureType.ENV, (39,))
-    with pytest.raises(UserError, match="environment_state"):
-        ls.LeRobotChunks(StandInPolicy(env_state), preprocess, postprocess)
+    other_state = StandInConfig()
+    other_state.input_features["observation.velocity"] = Feature(FeatureType.STATE, (7,))
+    with pytest.raises(UserError, match="observation.velocity"):
+        ls.LeRobotChunks(StandInPolicy(other_state), preprocess, postprocess)
     two_obs = StandInConfig(type="diffusion", observation_delta_indices=[-1, 0])
     with pytest.raises(UserError, match="--repeat-obs"):
         ls.LeRobotChunks(StandInPolicy(two_obs), preprocess, postprocess)
+
+
+def test_environment_state_is_the_flat_state_cut_after_the_robot_values():
+    """A state-only ACT/Diffusion (split_state.py's dataset: observation.state = the robot's first values,
+    observation.environment_state = the rest) gets the client's flat state cut at the same place."""
+    cfg = StandInConfig(input_features={ls.ENV: Feature(FeatureType.ENV, (3,)), ls.STATE: Feature(FeatureType.STATE, (2,))})
+    policy = StandInPolicy(cfg)
+    chunks = ls.LeRobotChunks(policy, lambda b: b, lambda a: a)
+    assert (chunks.images, chunks.state_dim) == ({}, 5)
+    assert metadata(chunks)["state_dim"] == 5
+    flat = np.arange(5, dtype=np.float32)
+    chunks([{ls.STATE: flat, "task": "t"}])
+    seen = policy.batches[-1]
+    assert torch.equal(seen[ls.STATE], torch.tensor([[0.0, 1.0]]))
+    assert torch.equal(seen[ls.ENV], torch.tensor([[2.0, 3.0, 4.0]]))
+    with pytest.raises(ls.BadRequest, match="must be 5 numbers"):
+        chunks([{ls.STATE: flat[:2], "task": "t"}])
 
 
 def test_repeat_obs_stacks_the_current_observation():

@@ -1,11 +1,14 @@
 """A real LeRobot 0.6.1 policy, end to end: trained a few steps by `lerobot-train` on a tiny Meta-World
 dataset that our writer made (`resvla collect`), served by the adapter from the LeRobot venv (a subprocess),
 evaluated by `resvla eval --policy ws://…`; and the adapter's chunk checked against LeRobot's own
-`select_action` queue. Runs only with -m slow and a LeRobot venv made by scripts/setup-lerobot.sh: its
+`select_action` queue. Then the state-only path the peer tables use: `split_state.py` on a 39-d dataset,
+`lerobot_fit.py` (LeRobot's policies in our batch loop, checked against LeRobotDataset at its start), served
+and evaluated the same way. Runs only with -m slow and a LeRobot venv made by scripts/setup-lerobot.sh: its
 interpreter $RESVLA_LEROBOT_PYTHON, else .venv-lerobot/bin/python (as resvla/data/lerobot_check_test.py)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -100,21 +103,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("kind", ["act", "diffusion"])
-def test_a_lerobot_policy_evaluated_through_the_adapter(kind, dataset, tmp_path):
-    ckpt = _train(kind, dataset, tmp_path / "train")
-    check = subprocess.run([PYTHON, "-c", SAME_AS_SELECT_ACTION, str(ckpt)], env=_venv_env(), capture_output=True,
-                           text=True, timeout=600)
-    assert check.returncode == 0, check.stderr[-3000:]
-    meta = json.loads(check.stdout.strip().splitlines()[-1])
-    assert meta["variant"] == f"lerobot-{kind}" and meta["chunk_size"] == (10 if kind == "act" else 8)
-
+@contextlib.contextmanager
+def _serving(ckpt: Path, cwd: Path, *extra: str):
+    """The adapter from the LeRobot venv on a free port; yields the port once /healthz answers."""
     port = _free_port()
-    cmd = [PYTHON, "-m", "resvla.peers.lerobot_server", "--policy", str(ckpt), "--port", str(port), "--device", "cpu"]
-    if kind == "diffusion":
-        cmd.append("--repeat-obs")  # n_obs_steps 2
-    server = subprocess.Popen(cmd, env=_venv_env(), cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True)
+    cmd = [PYTHON, "-m", "resvla.peers.lerobot_server", "--policy", str(ckpt), "--port", str(port), "--device", "cpu",
+           *extra]
+    server = subprocess.Popen(cmd, env=_venv_env(), cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 300
         while True:  # /healthz answers once the policy is loaded and the port open
@@ -125,12 +120,63 @@ def test_a_lerobot_policy_evaluated_through_the_adapter(kind, dataset, tmp_path)
                 assert server.poll() is None, server.stdout.read()
                 assert time.monotonic() < deadline, "the adapter did not start within 300 s"
                 time.sleep(1)
-        out = tmp_path / "eval"
-        assert main(["eval", "--policy", f"ws://127.0.0.1:{port}", "--suite", "reach-v3", "--episodes-per-task", "2",
-                     "--workers", "1", "--max-steps", "30", "--out", str(out), "--no-progress"]) == 0
+        yield port
     finally:
         server.terminate()
         server.wait(30)
+
+
+@pytest.mark.parametrize("kind", ["act", "diffusion"])
+def test_a_lerobot_policy_evaluated_through_the_adapter(kind, dataset, tmp_path):
+    ckpt = _train(kind, dataset, tmp_path / "train")
+    check = subprocess.run([PYTHON, "-c", SAME_AS_SELECT_ACTION, str(ckpt)], env=_venv_env(), capture_output=True,
+                           text=True, timeout=600)
+    assert check.returncode == 0, check.stderr[-3000:]
+    meta = json.loads(check.stdout.strip().splitlines()[-1])
+    assert meta["variant"] == f"lerobot-{kind}" and meta["chunk_size"] == (10 if kind == "act" else 8)
+
+    out = tmp_path / "eval"
+    with _serving(ckpt, tmp_path, *(["--repeat-obs"] if kind == "diffusion" else [])) as port:  # diffusion: n_obs_steps 2
+        assert main(["eval", "--policy", f"ws://127.0.0.1:{port}", "--suite", "reach-v3", "--episodes-per-task", "2",
+                     "--workers", "1", "--max-steps", "30", "--out", str(out), "--no-progress"]) == 0
     records = read_jsonl(out / "episodes.jsonl")
     assert len(records) == 2 and {r["policy"] for r in records} == {meta["policy_id"]}
     assert all(r["policy_calls"] >= 1 for r in records), records
+
+
+FIT = {"act": ["chunk_size=8", "n_action_steps=4", "dim_model=32", "n_heads=2", "dim_feedforward=64",
+               "n_encoder_layers=1", "n_vae_encoder_layers=1", "latent_dim=8"],
+       "diffusion": ["horizon=8", "n_action_steps=4", "n_obs_steps=1", "down_dims=[16,32]", "num_train_timesteps=10",
+                     "diffusion_step_embed_dim=16"]}
+
+
+@pytest.mark.parametrize("kind", ["act", "diffusion"])
+def test_state_only_peer_split_fitted_served_and_evaluated(kind, tmp_path):
+    import pyarrow.parquet as pq
+
+    src = tmp_path / "state"
+    assert main(["collect", "--suite", "reach-v3", "--episodes-per-task", "2", "--no-images", "--full-state",
+                 "--workers", "1", "--out", str(src), "--no-progress"]) == 0
+    split = tmp_path / "split"
+    done = subprocess.run([PYTHON, "-m", "resvla.peers.split_state", str(src), str(split), "--robot-dims", "4"],
+                          env=_venv_env(), capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    a = pq.read_table(sorted((src / "data").rglob("*.parquet"))).to_pydict()
+    b = pq.read_table(sorted((split / "data").rglob("*.parquet"))).to_pydict()
+    assert [r[:4] for r in a["observation.state"]] == b["observation.state"]  # the same frames, cut after the hand
+    assert [r[4:] for r in a["observation.state"]] == b["observation.environment_state"]
+    assert a["action"] == b["action"] and a["episode_index"] == b["episode_index"]
+
+    fit = tmp_path / "fit"
+    done = subprocess.run([PYTHON, "-m", "resvla.peers.lerobot_fit", kind, *FIT[kind], "--dataset", str(split),
+                           "--out", str(fit), "--steps", "3", "--batch-size", "4", "--lr", "1e-3", "--warmup", "1"],
+                          env=_venv_env(), capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "batch check against LeRobotDataset passed" in done.stdout
+    assert json.loads((fit / "fit.json").read_text())["steps"] == 3
+    out = tmp_path / "eval"
+    with _serving(fit / "pretrained_model", tmp_path) as port:
+        assert main(["eval", "--policy", f"ws://127.0.0.1:{port}", "--suite", "reach-v3", "--episodes-per-task", "2",
+                     "--workers", "1", "--max-steps", "20", "--out", str(out), "--no-progress"]) == 0
+    records = read_jsonl(out / "episodes.jsonl")
+    assert len(records) == 2 and all(r["policy_calls"] >= 5 for r in records), records  # 20 steps, chunks of 4
