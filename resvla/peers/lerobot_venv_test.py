@@ -111,14 +111,14 @@ def _serving(ckpt: Path, cwd: Path, *extra: str):
            *extra]
     server = subprocess.Popen(cmd, env=_venv_env(), cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + 300
+        deadline = time.monotonic() + 900  # importing LeRobot and torch: seconds idle, minutes on a loaded CPU
         while True:  # /healthz answers once the policy is loaded and the port open
             try:
                 urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2).read()
                 break
             except OSError:
                 assert server.poll() is None, server.stdout.read()
-                assert time.monotonic() < deadline, "the adapter did not start within 300 s"
+                assert time.monotonic() < deadline, "the adapter did not start within 900 s"
                 time.sleep(1)
         yield port
     finally:
