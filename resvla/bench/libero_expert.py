@@ -18,8 +18,12 @@ def _task_job(job: tuple[str, list[int]]) -> list[tuple[str, int, bool, int, int
     """All episodes of one task in one env (built once): (task, init state, success, steps, retries, note)."""
     task_id, inits = job
     from resvla.envs.libero.env import LiberoEnv
+    from resvla.errors import UserError
 
-    env = LiberoEnv(task_id, cameras=None)
+    try:
+        env = LiberoEnv(task_id, cameras=None)
+    except UserError as e:  # a scene that cannot be built (LIBERO-PRO assets not shipped): every episode says why
+        return [(task_id, init, False, 0, 0, str(e)) for init in inits]
     out = []
     try:
         for init in inits:
