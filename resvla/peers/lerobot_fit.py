@@ -75,12 +75,15 @@ class Frames:
     """The dataset's numeric columns in memory, and LeRobot's item for any frame index, batched."""
 
     def __init__(self, dataset, deltas: dict[str, list[int]]):
-        table = dataset.hf_dataset.with_format("numpy")
-        self.keys = [k for k, ft in dataset.meta.features.items()
-                     if ft["dtype"] not in ("image", "video", "string") and k not in ("index", "timestamp", "frame_index")]
-        if any(dataset.meta.features[k]["dtype"] in ("image", "video") for k in dataset.meta.features):
+        features = dataset.meta.features
+        if any(ft["dtype"] in ("image", "video") for ft in features.values()):
             raise ValueError("this loop trains on state-only datasets (the camera decode is what it would skip)")
-        self.columns = {k: torch.from_numpy(np.asarray(table[k], dtype=np.float32 if k not in ("episode_index", "task_index") else np.int64)) for k in self.keys}
+        table = dataset.hf_dataset.with_format("numpy")
+        self.keys = [k for k, ft in features.items()
+                     if ft["dtype"] != "string" and k not in ("index", "timestamp", "frame_index")]
+        indices = ("episode_index", "task_index")
+        self.columns = {k: torch.from_numpy(np.asarray(table[k], dtype=np.int64 if k in indices else np.float32))
+                        for k in self.keys}
         episodes = self.columns["episode_index"].reshape(-1)
         self.start = torch.zeros_like(episodes)
         self.end = torch.zeros_like(episodes)  # exclusive
@@ -118,10 +121,8 @@ def check_batches(frames: Frames, dataset, n: int = 16, seed: int = 0) -> None:
         for key, value in ours.items():
             if key == "task":
                 ok = value[i] == item["task"]
-            elif key.endswith("_is_pad"):
-                ok = torch.equal(value[i], item[key])
-            else:
-                ok = torch.allclose(value[i], item[key].to(torch.float32).reshape(value[i].shape), atol=0, rtol=0)
+            else:  # the same shape and the same values, bit for bit
+                ok = torch.equal(value[i], item[key] if key.endswith("_is_pad") else item[key].to(torch.float32))
             if not ok:
                 raise RuntimeError(f"batch check: {key} at frame {row} differs from LeRobotDataset's item")
 
@@ -175,7 +176,8 @@ def fit(kind: str, overrides: dict, dataset_root: Path, out: Path, *, steps: int
             log.append(row)
             print(f"{kind} step {step + 1}/{steps} loss {row['loss']:.4f} grad {row['grad_norm']:.2f} "
                   f"lr {row['lr']:.2e} {rate:.2f} steps/s ETA {(steps - step - 1) / rate / 60:.1f} min", flush=True)
-    target = out / "pretrained_model"
+    target = out / "pretrained_model"  # created only now: a refused or failed run leaves no folder
+    target.mkdir(parents=True)
     policy.save_pretrained(target)
     pre.save_pretrained(target)
     post.save_pretrained(target)
@@ -214,7 +216,6 @@ def main(argv=None) -> int:
             p.error(f"override {item!r} is not key=value")
         overrides[key] = _parse_value(value)
     torch.set_num_threads(1)
-    args.out.mkdir(parents=True)
     try:
         summary = fit(args.kind, overrides, args.dataset, args.out, steps=args.steps, batch_size=args.batch_size,
                       seed=args.seed, lr=args.lr, warmup=args.warmup, min_lr_ratio=args.min_lr_ratio)
