@@ -33,6 +33,10 @@ episodes.jsonl (not a glob), so a missing file is named; row counts, and each mp
 episodes' lengths; the result is written into a hidden sibling folder and renamed onto DST at the
 end (a failure leaves no DST), and a non-empty DST is refused. The source is never modified.
 Every problem with the input is a one-line `UserError`.
+
+One module (over 500 lines) because it is one format mapping, rule by rule as above: the v2.1 reading and
+v3.0 writing share the episode index, file sizes and timestamps, and splitting them would scatter that one
+mapping.
 """
 
 from __future__ import annotations

@@ -8,6 +8,10 @@ Resumable: every finished attempt is written atomically to `<out>.staging/` (one
 success, a small .failed marker otherwise) and skipped on a re-run. Only when every task
 is done is the dataset assembled (the writer builds it in a temporary folder and renames
 it onto `<out>`); the staging folder is then removed.
+
+One module (over 500 lines) because it is one pipeline: the settings, the attempts' staging files, the
+plan and the assembled dataset must agree on what decides a collection's content, and splitting them
+would scatter that one contract across files.
 """
 
 from __future__ import annotations

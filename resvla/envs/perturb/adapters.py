@@ -9,6 +9,9 @@ and `adapter_for` asks the simulator of the env's task.
 
 `Adapter` itself knows no simulator: it serves the axes that need none (language, and sensor
 noise on the observation's images) for any gymnasium env that reports its episode seed.
+
+One module (over 500 lines) because it is one interface and its implementations: a hook added to
+`Adapter` is implemented for every simulator in the same place, side by side.
 """
 
 from __future__ import annotations
