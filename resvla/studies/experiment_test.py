@@ -9,6 +9,8 @@ import torch
 from resvla import cli
 from resvla.errors import UserError
 from resvla.studies import experiment as ex
+from resvla.studies import presets
+from resvla.studies.report import chance_level, write_report
 
 torch.set_num_threads(1)
 TINY = {"hidden": 32, "heads": 2, "expert_depth": 1, "anchor_depth": 1, "anchor_queries": 2,
@@ -20,15 +22,15 @@ def _study(**kw):
                   nfes={"resvla-paper": [1, 2]}, seeds=(0,), demos_per_task=2, steps=6,
                   batch_size=8, eval_every=3, eval_episodes=1, final_episodes=1, max_episode_steps=30,
                   policy=dict(TINY))
-    return ex.Study(**{**values, **kw})
+    return presets.Study(**{**values, **kw})
 
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
-    study = ex.load_or_save_study(_study(), out)
+    study = presets.load_or_save_study(_study(), out)
     results = ex.run_study(study, out, workers=2, progress=False)
-    report = ex.write_report(results, out, "Tiny", "Does it run?")
+    report = write_report(results, out, "Tiny", "Does it run?")
     return out, study, results, report
 
 
@@ -88,47 +90,47 @@ def test_rerun_reuses_every_stage_and_other_settings_are_refused(finished, capsy
     assert "trained already" in capsys.readouterr().out
     assert [r["successes"] for r in again["rows"]] == [r["successes"] for r in results["rows"]]
     with pytest.raises(UserError, match="other settings"):
-        ex.load_or_save_study(_study(steps=7), out)
+        presets.load_or_save_study(_study(steps=7), out)
 
 
 def test_a_study_begun_with_the_cocos_arm_resumes_under_its_new_name(tmp_path):
     """The arm `cocos` is now `resvla-fullband`: a folder whose study.json and runs/ and eval/ name the old
     arm resumes with its own folders; a new folder uses the new name; other settings are still refused."""
-    old = ex._as_dict(_study(arms=("resvla-paper", "cocos"), nfes={"resvla-paper": [1], "cocos": [1, 2]}))
+    old = presets.as_dict(_study(arms=("resvla-paper", "cocos"), nfes={"resvla-paper": [1], "cocos": [1, 2]}))
     (tmp_path / "study.json").write_text(json.dumps(old))
     for sub in ("runs", "eval"):
         (tmp_path / sub / "cocos" / "seed0").mkdir(parents=True)
     study = _study(arms=("resvla-paper", "resvla-fullband"), nfes={"resvla-paper": [1], "resvla-fullband": [1, 2]})
-    assert ex.load_or_save_study(study, tmp_path) == study
+    assert presets.load_or_save_study(study, tmp_path) == study
     assert ex.run_dir(tmp_path, "resvla-fullband", 0) == tmp_path / "runs" / "cocos" / "seed0"
     assert ex.eval_dir(tmp_path, "resvla-fullband", 0, 2) == tmp_path / "eval" / "cocos" / "seed0" / "nfe2"
     assert ex.run_dir(tmp_path, "resvla-paper", 0) == tmp_path / "runs" / "resvla-paper" / "seed0"
     assert ex.run_dir(tmp_path / "new", "resvla-fullband", 0) == tmp_path / "new" / "runs" / "resvla-fullband" / "seed0"
     with pytest.raises(UserError, match="other settings"):
-        ex.load_or_save_study(_study(arms=("resvla-paper", "resvla-fullband"), nfes={"resvla-paper": [1]}), tmp_path)
+        presets.load_or_save_study(_study(arms=("resvla-paper", "resvla-fullband"), nfes={"resvla-paper": [1]}), tmp_path)
 
 
 def test_presets_and_bad_names():
-    s = ex.build_study("h2-inference", seeds=2, steps=100)
+    s = presets.build_study("h2-inference", seeds=2, steps=100)
     assert s.seeds == (0, 1) and s.nfes_for("pi0") == [1, 2, 4, 10] and s.nfes_for("regression") == [None]
-    assert ex.build_study("h1-lang", seeds=1).suite == "mw-lang" and 0.25 <= ex.chance_level("mw-lang") <= 0.5
-    assert ex.chance_level("mw-lang/reach-blue") == 0.25 and ex.chance_level("reach-v3") is None
+    assert presets.build_study("h1-lang", seeds=1).suite == "mw-lang" and 0.25 <= chance_level("mw-lang") <= 0.5
+    assert chance_level("mw-lang/reach-blue") == 0.25 and chance_level("reach-v3") is None
     with pytest.raises(UserError):
-        ex.build_study("h3", seeds=1)
+        presets.build_study("h3", seeds=1)
 
 
 def test_experiment_takes_train_overrides_in_train_names(tmp_path, monkeypatch, capsys):
-    study = ex.build_study("h2-learning", 1, overrides=["policy.hidden=96", "policy.backbone.width=32",
-                                                         "optim.weight_decay=0.0"])
-    assert study.policy == {**ex.CPU_POLICY, "hidden": 96, "backbone": {"width": 32}}
+    study = presets.build_study("h2-learning", 1, overrides=["policy.hidden=96", "policy.backbone.width=32",
+                                                              "optim.weight_decay=0.0"])
+    assert study.policy == {**presets.CPU_POLICY, "hidden": 96, "backbone": {"width": 32}}
     assert study.train_overrides == ("optim.weight_decay=0.0",)
     cfg = ex.train_config(study, "resvla-paper", 0, tmp_path / "none", tmp_path / "run")
     assert (cfg.policy.hidden, cfg.policy.backbone.width, cfg.optim.weight_decay) == (96, 32, 0.0)
-    assert ex.build_study("h2-learning", 1, overrides=["hidden=96"]).policy["hidden"] == 96  # deprecated, read
+    assert presets.build_study("h2-learning", 1, overrides=["hidden=96"]).policy["hidden"] == 96  # deprecated, read
     assert "write policy.hidden=" in capsys.readouterr().err
     for bad, match in [(["seed=3"], "--seeds"), (["policy.preset=release"], "arms"), (["optim.lr=1"], "optim.lr")]:
         with pytest.raises(UserError, match=match):
-            ex.build_study("h2-learning", 1, overrides=bad)
+            presets.build_study("h2-learning", 1, overrides=bad)
     seen = {}
     monkeypatch.setattr(ex, "run", lambda args: seen.setdefault("o", (args.preset, args.overrides)) and 0)
     assert cli.main(["experiment", "h2-learning", "policy.hidden=96", "--seeds", "1", "optim.eps=1e-6"]) == 0
@@ -141,9 +143,9 @@ def test_language_study_with_camera_and_frozen_backbone(tmp_path):
     policy = {**TINY, "backbone": {"name": "frozen", "width": 32}}
     study = _study(suite="mw-lang/reach-blue,mw-lang/reach-green", arms=("resvla-paper",), nfes={}, steps=4,
                    eval_every=4, camera="corner2", image_size=96, policy=policy)
-    ex.load_or_save_study(study, tmp_path)
+    presets.load_or_save_study(study, tmp_path)
     results = ex.run_study(study, tmp_path, workers=1, progress=False)
-    report = ex.write_report(results, tmp_path, "lang", "?")
+    report = write_report(results, tmp_path, "lang", "?")
     cfg = json.loads((ex.run_dir(tmp_path, "resvla-paper", 0) / "train_config.json").read_text())
     assert cfg["policy"]["image_keys"] == ["observation.images.corner2"] and cfg["policy"]["backbone"]["name"] == "frozen"
     assert [r["n"] for r in results["rows"]] == [2]

@@ -8,7 +8,7 @@ Arms: ResVLA (paper preset), π0-style, regression, anchor-only, resvla-fullband
 DCT split; the arm was named cocos, and study folders begun under that name resume) and mip (two-step
 regression). The clean suite is `reach-v3`, the obstacle suite
 `mw-obstacle/reach-post` (the same reach task with a cup-shaped post between start and goal;
-resvla/envs/metaworld/obstacle.py). Each suite is one `experiment.Study` run by experiment.py's own
+resvla/envs/metaworld/obstacle.py). Each suite is one `presets.Study` run by experiment.py's own
 pipeline (collect → train with periodic evaluation → final evaluation at NFE 1, 2, 4, 10 for the
 flow arms), so it resumes the same way; OUT/<suite>/report.md is that study's report and
 OUT/report.md adds paired differences (ResVLA − each arm at the same NFE; each arm obstacle − clean).
@@ -34,8 +34,9 @@ from pathlib import Path
 from resvla.envs.seeds import split_and_index
 from resvla.errors import UserError
 from resvla.eval import compare
-from resvla.studies import experiment
-from resvla.studies.experiment import ARMS, Study
+from resvla.studies import experiment, presets
+from resvla.studies.presets import ARMS, Study
+from resvla.studies.report import arms_table, write_report
 
 MECHANISM_ARMS = ("resvla-paper", "pi0", "regression", "anchor-only", "resvla-fullband", "mip")
 SUITES = {"clean": "reach-v3", "obstacle": "mw-obstacle/reach-post"}
@@ -62,7 +63,7 @@ class Settings:
 
 def build_studies(s: Settings) -> dict[str, Study]:
     """label → Study: one per suite, then one per σ of the sweep (obstacle suite, ResVLA only)."""
-    arms = tuple(experiment.OLD_ARM_NAMES.get(a, a) for a in s.arms)  # `--arms cocos` still names its arm
+    arms = tuple(presets.OLD_ARM_NAMES.get(a, a) for a in s.arms)  # `--arms cocos` still names its arm
     unknown = [a for a in arms if a not in ARMS]
     if unknown:
         raise UserError(f"unknown arm(s) {unknown}; choose from {', '.join(ARMS)}")
@@ -101,7 +102,7 @@ Runs = Callable[[dict], list]  # a row → its per-seed episode outcomes (compar
 def eval_runs(where: Path, seeds) -> Runs:
     """A row of the study in `where` → one `compare.load` per training seed (its final evaluation)."""
     def runs(row: dict) -> list:
-        nfe = row["nfe"] if experiment.VARIANTS[experiment.ARMS[row["arm"]].variant].flow else None
+        nfe = row["nfe"] if experiment.VARIANTS[ARMS[row["arm"]].variant].flow else None
         return [compare.load(experiment.eval_dir(where, row["arm"], s, nfe)) for s in seeds]
     return runs
 
@@ -179,7 +180,7 @@ def write_summary(results: dict[str, dict], settings: Settings, out: Path) -> Pa
     summary: dict = {"settings": vars(settings), "suites": {}}
     seeds = range(settings.seeds)
     runs = {label: eval_runs(out / label, seeds) for label in results}
-    lines += ["## Trainable parameters", "", experiment.arms_table(next(iter(results.values()))["rows"]), "",
+    lines += ["## Trainable parameters", "", arms_table(next(iter(results.values()))["rows"]), "",
               INTERVALS, ""] if results else []
     for label, res in results.items():
         lines += [f"## {label}: `{res['study']['suite']}`", "", results_table(res["rows"]), "",
@@ -211,10 +212,10 @@ def run_mechanisms(settings: Settings, out: Path, workers: int = 2, progress: bo
     results = {}
     for label, study in build_studies(settings).items():
         where = out / label
-        experiment.load_or_save_study(study, where)
+        presets.load_or_save_study(study, where)
         print(f"\n=== {label}: {study.suite} ===", flush=True)
         res = experiment.run_study(study, where, workers=workers, progress=progress)
-        experiment.write_report(res, where, f"Mechanisms: {label} ({study.suite})", QUESTION)
+        write_report(res, where, f"Mechanisms: {label} ({study.suite})", QUESTION)
         results[label] = res
     write_summary(results, settings, out)
     return results

@@ -7,7 +7,7 @@ from resvla.envs.seeds import episode_seed
 from resvla.errors import UserError
 from resvla.policy.variants import VARIANTS
 from resvla.studies import mechanisms
-from resvla.studies.experiment import ARMS
+from resvla.studies.presets import ARMS
 
 
 def row(arm, nfe, k, n=30, seeds=(0.5, 0.5, 0.5)):

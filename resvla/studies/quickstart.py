@@ -38,8 +38,9 @@ from resvla.common.tables import markdown_table
 from resvla.config import apply_overrides, to_dict
 from resvla.errors import UserError
 from resvla.studies import experiment as ex
+from resvla.studies import presets
 from resvla.studies.jobs import Job, format_seconds, run_jobs
-from resvla.studies.report import results_table
+from resvla.studies.report import arms_table, results_table, write_report
 from resvla.train import config as tc
 from resvla.train.runlog import TRAIN_LOG
 
@@ -60,7 +61,7 @@ QUESTION = ("With the same data, network, steps and batch, how does ResVLA (anch
             "with the π0-style flow from noise in closed loop, and at what inference cost per NFE?")
 
 
-def calibrate(study: ex.Study, dataset: Path, workers: int, progress: bool) -> dict[str, float]:
+def calibrate(study: presets.Study, dataset: Path, workers: int, progress: bool) -> dict[str, float]:
     """Seconds per training step of each arm, measured as the real runs will go: the real training
     loop, the arms side by side in `workers` processes, after a warm-up window."""
 
@@ -79,7 +80,7 @@ def calibrate(study: ex.Study, dataset: Path, workers: int, progress: bool) -> d
             recs = [r for r in read_jsonl(Path(tmp) / arm / TRAIN_LOG) if r["step"] > CALIBRATION_WINDOW]
             out[arm] = statistics.median(1.0 / r["steps_per_s"] for r in recs)
             if progress:
-                print(f"  {ex.ARMS[arm].label}: {1000 * out[arm]:.0f} ms per step at batch {study.batch_size} "
+                print(f"  {presets.ARMS[arm].label}: {1000 * out[arm]:.0f} ms per step at batch {study.batch_size} "
                       f"({100 * statistics.mean(r['data_share'] for r in recs):.0f} % waiting for data)", flush=True)
     return out
 
@@ -97,23 +98,23 @@ def parse_overrides(items: list[str]) -> tuple[dict, tuple[str, ...]]:
     """`policy.hidden=128 policy.backbone.width=128 optim.weight_decay=0` (`resvla train`'s names) → the
     nested policy values both policies share, and the other training overrides; checked before any work.
     The old short names (hidden=128) are still read as policy.hidden=128, with a deprecation note."""
-    return ex.study_overrides(items, "quickstart")
+    return presets.study_overrides(items, "quickstart")
 
 
 def _merged(base: dict, extra: dict) -> dict:
-    return ex.merged(base, extra)
+    return presets.merged(base, extra)
 
 
-def make_study(steps: int, args, eval_points: int = 4) -> ex.Study:
+def make_study(steps: int, args, eval_points: int = 4) -> presets.Study:
     policy, train = parse_overrides(args.overrides)
     arms = parse_arms(args.arms)
-    return ex.Study(name="quickstart", suite=args.suite, arms=arms, nfes={a: NFES[a] for a in arms}, seeds=(0,),
-                    steps=steps,
-                    eval_every=max(1, steps // eval_points), demos_per_task=args.episodes_per_task,
-                    batch_size=args.batch_size, eval_episodes=DEFAULTS["eval_episodes"],
-                    final_episodes=args.eval_episodes,
-                    policy=_merged(ex.CPU_POLICY, policy), train_overrides=train,
-                    match_params=False)  # its plain π0-style arm stands beside the explicit pi0-matched one
+    return presets.Study(name="quickstart", suite=args.suite, arms=arms, nfes={a: NFES[a] for a in arms}, seeds=(0,),
+                         steps=steps,
+                         eval_every=max(1, steps // eval_points), demos_per_task=args.episodes_per_task,
+                         batch_size=args.batch_size, eval_episodes=DEFAULTS["eval_episodes"],
+                         final_episodes=args.eval_episodes,
+                         policy=_merged(presets.CPU_POLICY, policy), train_overrides=train,
+                         match_params=False)  # its plain π0-style arm stands beside the explicit pi0-matched one
 
 
 def parse_arms(text: str | None) -> tuple[str, ...]:
@@ -148,7 +149,7 @@ def checks(rows: list[dict], curves: dict[str, list[dict]]) -> list[dict]:
                         "value": r4["success"] - other["success"],
                         "text": f"{r4['success']:.3f} vs {other['success']:.3f}",
                         "ok": r4["success"] >= other["success"]})
-    labels = [k for k in curves if k.startswith((ex.ARMS["resvla-paper"].label + ",", ex.ARMS["pi0"].label + ","))]
+    labels = [k for k in curves if k.startswith((presets.ARMS["resvla-paper"].label + ",", presets.ARMS["pi0"].label + ","))]
     if len(labels) == 2:
         a, b = (curves[k] for k in labels)
         shared = sorted({p["step"] for p in a} & {p["step"] for p in b})
@@ -171,7 +172,7 @@ class EarlyResults:
     so far, so the first arm's result is there long before the last one's (the full report replaces
     the file at the end, with the latency of each policy call timed alone)."""
 
-    def __init__(self, study: ex.Study, out: Path, title: str):
+    def __init__(self, study: presets.Study, out: Path, title: str):
         self.study, self.out, self.title, self.rows = study, out, title, {}
         self.wanted = [(arm, nfe) for arm in study.arms for nfe in study.nfes_for(arm)]
 
@@ -181,7 +182,7 @@ class EarlyResults:
             summary = self.out_of(arm, nfe)
             if (arm, nfe) in self.rows or summary is None:
                 continue
-            self.rows[arm, nfe] = row = {"arm": arm, "label": ex.ARMS[arm].label, "nfe": nfe,
+            self.rows[arm, nfe] = row = {"arm": arm, "label": presets.ARMS[arm].label, "nfe": nfe,
                                          **ex.pooled([summary]), "ms_per_chunk": None}
             new.append(row)
         for r in new:
@@ -203,7 +204,7 @@ class EarlyResults:
 
     def write(self) -> None:
         rows = [self.rows[k] for k in self.wanted if k in self.rows]
-        waiting = [f"{ex.ARMS[a].label} NFE {n}" for a, n in self.wanted if (a, n) not in self.rows]
+        waiting = [f"{presets.ARMS[a].label} NFE {n}" for a, n in self.wanted if (a, n) not in self.rows]
         text = [f"# {self.title} (in progress)", "",
                 f"The final evaluations finished so far ({len(rows)} of {len(self.wanted)}); still running: "
                 f"{', '.join(waiting) or 'none'}. The latency per chunk is timed at the end, when this file is "
@@ -250,10 +251,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     tc.add_overrides_argument(
         parser, "`resvla train` config overrides shared by every policy, in its names (resvla train --list-keys), "
                 "e.g. policy.hidden=128 policy.expert_depth=4 optim.weight_decay=0 (network default: "
-                f"{' '.join(ex.flat('policy.', ex.CPU_POLICY))})")
+                f"{' '.join(presets.flat('policy.', presets.CPU_POLICY))})")
 
 
-def _plan(args, out: Path, progress: bool) -> ex.Study:
+def _plan(args, out: Path, progress: bool) -> presets.Study:
     """The study to run: the saved one on a rerun, else a new one: DEFAULT_STEPS or --steps, or fitted to
     --minutes."""
     saved = out / "study.json"
@@ -264,9 +265,9 @@ def _plan(args, out: Path, progress: bool) -> ex.Study:
                             "or choose another --out")
         study = make_study(data["steps"], args)
         print(f"resuming the plan in {saved}: {study.steps} steps per policy", flush=True)
-        return ex.load_or_save_study(study, out)
+        return presets.load_or_save_study(study, out)
     if args.minutes is None:
-        return ex.load_or_save_study(make_study(DEFAULT_STEPS if args.steps is None else args.steps, args), out)
+        return presets.load_or_save_study(make_study(DEFAULT_STEPS if args.steps is None else args.steps, args), out)
     probe = make_study(MIN_STEPS, args)
     print("\n[0/3] collect the demonstrations and measure a training step of each policy", flush=True)
     data = ex.collect_data(probe, ex.dataset_dir(out), args.workers, progress)
@@ -275,7 +276,7 @@ def _plan(args, out: Path, progress: bool) -> ex.Study:
     print(f"  → {steps} steps per policy fit a {args.minutes:g}-minute budget "
           f"(about {steps * max(step_s.values()) / 60:.1f} min of training)", flush=True)
     study = make_study(steps, args)
-    ex.load_or_save_study(study, out)
+    presets.load_or_save_study(study, out)
     (out / "calibration.json").write_text(json.dumps({"step_s": step_s, "minutes": args.minutes}, indent=2) + "\n")
     return study
 
@@ -291,7 +292,7 @@ def run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     plan = f"budget {args.minutes:g} min" if args.minutes is not None else \
         f"{DEFAULT_STEPS if args.steps is None else args.steps} steps"
-    arms = ", ".join(ex.ARMS[a].label for a in parse_arms(args.arms))
+    arms = ", ".join(presets.ARMS[a].label for a in parse_arms(args.arms))
     print(f"resvla quickstart → {out}  ({arms} on {args.suite}, {plan})", flush=True)
     study = _plan(args, out, progress)
     plan_s = time.perf_counter() - t0
@@ -301,12 +302,12 @@ def run(args: argparse.Namespace) -> int:
                            every_s=args.log_every, on_job_done=EarlyResults(study, out, title))
     results["wall_s"] = {"plan": plan_s, **results["wall_s"], "total": time.perf_counter() - t0}
     results["checks"] = checks(results["rows"], results["curves"])
-    report = ex.write_report(results, out, title, QUESTION, report_name="results.md")
+    report = write_report(results, out, title, QUESTION, report_name="results.md")
     with open(report, "a") as f:
         f.write("## Goals\n\n" + checks_markdown(results["checks"]) + "\n")
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
 
-    print("\n" + ex.arms_table(results["rows"]))
+    print("\n" + arms_table(results["rows"]))
     print("\n" + results_table(results["rows"]))
     print(checks_markdown(results["checks"]))
     print(f"done in {format_seconds(results['wall_s']['total'])}: {report} · {out / 'results.json'} · "

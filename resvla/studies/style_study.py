@@ -35,6 +35,7 @@ from resvla.eval.evaluate import evaluate
 from resvla.eval.metrics import wilson_interval
 from resvla.eval.options import RunOptions
 from resvla.studies import experiment as ex
+from resvla.studies import presets
 from resvla.train import checkpoint as ckpt
 from resvla.train.runlog import EVAL_LOG
 
@@ -141,13 +142,13 @@ def measure_demonstrations(style, tasks: Sequence[str], episodes: int, mode_seed
 # ---- training the three variants on each style ---------------------------------------------------
 
 
-def make_study(style: str, args) -> experiment.Study:  # noqa: F821 (imported lazily)
+def make_study(style: str, args) -> presets.Study:
     """One style's study: the experiment pipeline's network, arms and budget, on this style's data."""
 
-    return ex.Study(name=f"style-{style}", suite=args.suite, arms=ARMS, seeds=(args.seed,),
-                    demos_per_task=args.demos_per_task, full_state=True, steps=args.steps,
-                    batch_size=args.batch_size, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                    final_episodes=args.eval_episodes)
+    return presets.Study(name=f"style-{style}", suite=args.suite, arms=ARMS, seeds=(args.seed,),
+                         demos_per_task=args.demos_per_task, full_state=True, steps=args.steps,
+                         batch_size=args.batch_size, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                         final_episodes=args.eval_episodes)
 
 
 def success_curve(run_dir: Path) -> list[dict]:
