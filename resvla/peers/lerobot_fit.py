@@ -1,6 +1,7 @@
 """Train a LeRobot 0.6.1 policy (ACT, Diffusion, …) on a state-only dataset held in memory.
 
-Runs INSIDE a LeRobot 0.6.1 virtual environment, like `lerobot_server.py`; of resvla it imports nothing.
+Runs INSIDE a LeRobot 0.6.1 virtual environment, like `lerobot_server.py`; of resvla it imports only
+`split_state.check_paths` (which imports nothing of ours).
 
 Why not `lerobot-train`: on the 2-core development CPU its data loader cost 4.6–4.9 s per batch of 128
 (`data_s` in its log, 2026-12-22, `--num_workers=0`, LIBERO privileged state, ACT chunk 100 and Diffusion
@@ -34,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ACTION = "action"
+from resvla.peers.split_state import check_paths
 
 
 def _parse_value(text: str):
@@ -46,6 +47,7 @@ def _parse_value(text: str):
 
 def build(kind: str, overrides: dict, dataset_root: Path):
     """The LeRobot dataset (read mode), policy config, policy and processors, as lerobot-train builds them."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies import make_policy, make_pre_post_processors
     from lerobot.policies.factory import make_policy_config
@@ -54,21 +56,10 @@ def build(kind: str, overrides: dict, dataset_root: Path):
     cfg = make_policy_config(kind, device="cpu", push_to_hub=False, **overrides)
     policy = make_policy(cfg, ds_meta=meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    deltas = {key: list(idx) for key, idx in _delta_indices(cfg, meta).items()}
-    dataset = LeRobotDataset("local/fit", root=dataset_root,
-                             delta_timestamps={k: [i / meta.fps for i in v] for k, v in deltas.items()})
+    timestamps = resolve_delta_timestamps(cfg, meta) or {}  # lerobot-train's own offsets, in seconds
+    dataset = LeRobotDataset("local/fit", root=dataset_root, delta_timestamps=timestamps or None)
+    deltas = {key: [round(t * meta.fps) for t in ts] for key, ts in timestamps.items()}  # the same, in frames
     return dataset, cfg, policy, pre, post, deltas
-
-
-def _delta_indices(cfg, meta) -> dict[str, list[int]]:
-    """The offsets LeRobot's `resolve_delta_timestamps` gives each feature (observations, action)."""
-    out = {}
-    for key in meta.features:
-        if key == ACTION and cfg.action_delta_indices is not None:
-            out[key] = cfg.action_delta_indices
-        elif key.startswith("observation.") and cfg.observation_delta_indices is not None:
-            out[key] = cfg.observation_delta_indices
-    return out
 
 
 class Frames:
@@ -198,15 +189,12 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--lr", type=float, default=None, help="peak lr, linear warm-up then cosine to 0 (default: the preset's)")
+    p.add_argument("--lr", type=float, default=None, help="peak lr, linear warm-up then cosine to lr × --min-lr-ratio (default: the preset's lr and schedule)")
     p.add_argument("--warmup", type=int, default=200, help="warm-up steps when --lr is given")
     p.add_argument("--min-lr-ratio", type=float, default=0.1,
                    help="with --lr: the cosine ends at lr × this (resvla's optim.min_lr_ratio default, 0.1)")
     args = p.parse_args(argv)
-    if args.out.exists():
-        p.error(f"{args.out} exists; give a new folder")
-    if not (args.dataset / "meta" / "info.json").is_file():
-        p.error(f"{args.dataset} is not a LeRobot v3 dataset (no meta/info.json)")
+    check_paths(p, args.dataset, args.out)
     if args.steps < 1 or args.batch_size < 1 or args.warmup < 0 or not 0 <= args.min_lr_ratio <= 1:
         p.error("--steps and --batch-size must be ≥ 1, --warmup ≥ 0, --min-lr-ratio in [0, 1]")
     overrides = {}

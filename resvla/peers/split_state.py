@@ -61,6 +61,15 @@ def split(src: Path, dst: Path, robot_dims: int, repo_id: str = "local/split") -
     return {"episodes": int(len(np.unique(episodes))), "frames": int(len(episodes)), STATE: robot_dims, ENV: dim - robot_dims}
 
 
+def check_paths(parser: argparse.ArgumentParser, dataset: Path, out: Path) -> None:
+    """One-line refusals before anything is read or written: an existing output folder, a folder that is not a
+    LeRobot v3 dataset (shared with lerobot_fit.py)."""
+    if out.exists():
+        parser.error(f"{out} exists; give a new folder")
+    if not (dataset / "meta" / "info.json").is_file():
+        parser.error(f"{dataset} is not a LeRobot v3 dataset (no meta/info.json)")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m resvla.peers.split_state", description=__doc__.split("\n\n")[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -69,10 +78,7 @@ def main(argv=None) -> int:
     p.add_argument("--robot-dims", type=int, required=True,
                    help="how many leading state values are the robot's (LIBERO privileged: 8; Meta-World: 4)")
     args = p.parse_args(argv)
-    if args.dst.exists():
-        p.error(f"{args.dst} exists; give a new folder")
-    if not (args.src / "meta" / "info.json").is_file():
-        p.error(f"{args.src} is not a LeRobot v3 dataset (no meta/info.json)")
+    check_paths(p, args.src, args.dst)
     try:
         summary = split(args.src, args.dst, args.robot_dims)
     except ValueError as e:
