@@ -34,6 +34,16 @@ def is_main_rank() -> bool:
     return int(os.environ.get("RANK", "0")) == 0
 
 
+def close_process_group() -> None:
+    """A multi-process run (accelerate launch) tears its process group down itself: left to interpreter exit,
+    gloo's threads were destroyed while joinable and one rank aborted ("terminate called without an active
+    exception", exit -6) after a finished run, seen once in CI on a loaded machine (2026-12-22)."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
 def _allow_precision(mixed_precision: str) -> None:
     """accelerate keeps one AcceleratorState per process and refuses a second Accelerator with another
     precision; a single process that trains again (a notebook, a study's next arm) may ask for one."""

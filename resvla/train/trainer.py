@@ -307,13 +307,7 @@ def train(cfg: tc.TrainConfig, resume: bool = False, progress: bool = True) -> d
     try:
         return Trainer(cfg, resume=resume, progress=progress).fit()
     finally:
-        # A multi-process run (accelerate launch) tears its process group down itself: left to interpreter exit,
-        # gloo's threads were destroyed while joinable and one rank aborted ("terminate called without an active
-        # exception", exit -6) after a finished run, seen once in CI on a loaded machine (2026-12-22).
-        import torch.distributed as dist
-
-        if dist.is_available() and dist.is_initialized():
-            dist.destroy_process_group()
+        engine.close_process_group()
 
 
 # ---- CLI --------------------------------------------------------------------------------------
