@@ -82,7 +82,7 @@ from resvla.serve import msgpack_numpy
 log = logging.getLogger("resvla.peers.lerobot_server")
 
 SERVER = "resvla-lerobot"  # RemotePolicy accepts servers that speak the __batch__ and rng_state extensions
-BATCH, RNG_STATE, SEED = "__batch__", "rng_state", "seed"  # as in resvla/serve/server.py
+BATCH, RNG_STATE, SEED = "__batch__", "rng_state", "seed"  # as in resvla/serve/requests.py
 STATE, ENV, TASK, IMAGE_PREFIX = "observation.state", "observation.environment_state", "task", "observation.images."
 MAX_ROWS = 256
 # The key map RemotePolicy reads: clients send the policy's own feature names (resvla's Meta-World names).

@@ -35,8 +35,8 @@ from resvla.policy.batch import STATE, TASK, take_rows
 from resvla.policy.broker import ActionChunkBroker
 from resvla.serve import msgpack_numpy
 from resvla.serve.keymaps import KeyMap
+from resvla.serve.requests import BATCH, RNG_STATE
 
-BATCH, RNG_STATE = "__batch__", "rng_state"  # as in resvla/serve/server.py (kept free of its server imports)
 # Servers that speak the __batch__ and rng_state extensions: `resvla serve` and resvla/peers/lerobot_server.py.
 SERVERS = ("resvla", "resvla-lerobot")
 TIMEOUT_ENV, DEFAULT_TIMEOUT_S = "RESVLA_SERVER_TIMEOUT_S", 300.0
