@@ -11,16 +11,19 @@ test: setup
 	.venv/bin/ruff check resvla
 	.venv/bin/python -m pytest -q
 
-# The core concepts alone (math, anchor, normalizer, presets, the variant table, the policy on a
-# tiny synthetic problem, old checkpoints, batch keys, broker, shared helpers, CLI dispatch): no
-# simulator, no second process (the cross-process lock, pool and byte-identity tests stay in `make
-# test`). Reuses .venv without running the set-up when it exists.
+# The core concepts alone (math, anchor, normalizer, presets, the variant table, the policy's
+# mechanics, old checkpoints, batch keys, broker, shared helpers, CLI dispatch), in seconds: no
+# simulator, no second process, no training. `make test` keeps what is left out: the cross-process
+# lock, pool and byte-identity tests, and the `learns` tests of policy_test.py and variants_test.py
+# (every variant trained on the synthetic problem: learns, follows the instruction, reloads).
+# Reuses .venv without running the set-up when it exists.
 CORE_TESTS = resvla/spectral_test.py resvla/flow_test.py resvla/config_test.py resvla/cli_test.py \
 	resvla/common/digest_test.py resvla/common/images_test.py resvla/common/jsonl_test.py \
 	resvla/common/weights_test.py resvla/nn/anchor_test.py resvla/policy/normalize_test.py \
 	resvla/policy/batch_test.py resvla/policy/broker_test.py resvla/policy/variants_test.py \
 	resvla/policy/policy_test.py resvla/policy/old_checkpoint_test.py
-CORE_SKIP = --deselect resvla/common/weights_test.py::test_the_same_tensors_give_the_same_bytes_in_every_process
+CORE_SKIP = -m "not slow and not learns" \
+	--deselect resvla/common/weights_test.py::test_the_same_tensors_give_the_same_bytes_in_every_process
 
 test-core:
 	@test -x .venv/bin/python || bash scripts/setup.sh

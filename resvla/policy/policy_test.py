@@ -65,6 +65,14 @@ def train(policy, steps=150, seed=0):
 VARIANTS = [("resvla", "paper"), ("resvla", "release"), ("pi0", None), ("regression", None)]
 
 
+def fresh(variant, preset=None):
+    """An untrained policy with the problem's stats, for the tests of mechanics that learning does not change."""
+    torch.manual_seed(0)
+    return Policy(small_config(variant, preset), stats_of(make_batch(4096, torch.Generator().manual_seed(123))))
+
+
+# The tests that read `trained` (its set-up trains every variant: most of this file's time) are marked
+# `learns`: they run in the default suite, `make test-core` leaves them out (the marker is in pyproject.toml).
 @pytest.fixture(scope="module")
 def trained():
     torch.set_num_threads(1)
@@ -77,6 +85,7 @@ def trained():
     return out
 
 
+@pytest.mark.learns
 @pytest.mark.parametrize("variant,preset", VARIANTS)
 def test_every_variant_learns(trained, variant, preset):
     _, losses = trained[(variant, preset)]
@@ -84,6 +93,7 @@ def test_every_variant_learns(trained, variant, preset):
     assert last < 0.5 * first, (first, last)
 
 
+@pytest.mark.learns
 def test_resvla_source_is_closer_to_the_data_than_noise(trained):
     """Paper Prop. 2: the anchored source sits near the target, N(0, I) does not."""
     resvla, _ = trained[("resvla", "paper")]
@@ -102,6 +112,7 @@ def test_resvla_source_is_closer_to_the_data_than_noise(trained):
     assert (anchor - x_s).pow(2).mean() < 0.2 * x_s.pow(2).mean()
 
 
+@pytest.mark.learns
 @pytest.mark.parametrize("variant,preset", VARIANTS)
 def test_instruction_decides_the_trajectory(trained, variant, preset):
     policy, _ = trained[(variant, preset)]
@@ -113,6 +124,7 @@ def test_instruction_decides_the_trajectory(trained, variant, preset):
     assert chunk[0, -1, 0] < -0.4 and chunk[1, -1, 0] > 0.4, chunk[:, -1]
 
 
+@pytest.mark.learns
 def test_save_and_reload_give_identical_samples(trained, tmp_path):
     for variant, preset in VARIANTS:
         policy, _ = trained[(variant, preset)]
@@ -130,8 +142,8 @@ def test_save_and_reload_give_identical_samples(trained, tmp_path):
     assert not list(tmp_path.rglob("*.pt")) and not list(tmp_path.rglob("*.pkl"))
 
 
-def test_select_action_executes_n_steps_then_replans(trained):
-    policy, _ = trained[("resvla", "paper")]
+def test_select_action_executes_n_steps_then_replans():
+    policy = fresh("resvla", "paper")
     policy.eval()
     batch = make_batch(2, torch.Generator().manual_seed(5))
     calls = []
@@ -154,8 +166,8 @@ def test_select_action_executes_n_steps_then_replans(trained):
         del policy.sample
 
 
-def test_padded_steps_do_not_count(trained):
-    policy, _ = trained[("regression", None)]
+def test_padded_steps_do_not_count():
+    policy = fresh("regression")
     batch = make_batch(8, torch.Generator().manual_seed(9))
     batch["action_is_pad"][:, 10:] = True
     torch.manual_seed(0)
@@ -166,8 +178,8 @@ def test_padded_steps_do_not_count(trained):
     assert torch.allclose(base, garbage)
 
 
-def test_bad_inputs_are_user_errors(trained, tmp_path):
-    policy, _ = trained[("pi0", None)]
+def test_bad_inputs_are_user_errors(tmp_path):
+    policy = fresh("pi0")
     batch = make_batch(2, torch.Generator().manual_seed(0))
     with pytest.raises(UserError, match="observation.state"):
         policy.sample({"observation.state": torch.zeros(2, 5), "task": ["a", "b"]})

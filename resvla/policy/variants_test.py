@@ -30,6 +30,7 @@ def normalized_sample(policy, batch, nfe=None, generator=None):
     return path[-1], path
 
 
+# `learns` (as in policy_test.py): the tests that read `trained` are in the default suite, not in make test-core.
 @pytest.fixture(scope="module")
 def trained():
     torch.set_num_threads(1)
@@ -173,6 +174,7 @@ def test_mip_t_star_is_mips_alone_and_an_old_mip_config_is_refused():
 # ---- trained on the synthetic problem ----------------------------------------------------------------
 
 
+@pytest.mark.learns
 @pytest.mark.parametrize("variant", NEW)
 def test_new_variant_learns_and_follows_the_instruction(trained, variant):
     policy, losses = trained[variant]
@@ -190,8 +192,9 @@ def test_new_variant_learns_and_follows_the_instruction(trained, variant):
     assert torch.equal(path[-1], x1)
 
 
-def test_anchor_only_executes_the_low_pass_anchor(trained):
-    policy, _ = trained["anchor-only"]
+def test_anchor_only_executes_the_low_pass_anchor():
+    torch.manual_seed(0)
+    policy = Policy(config_of("anchor-only"), stats_of(make_batch(4096, torch.Generator().manual_seed(123))))
     policy.eval()
     batch = make_batch(6, torch.Generator().manual_seed(2))
     x1, _ = normalized_sample(policy, batch)
@@ -201,6 +204,7 @@ def test_anchor_only_executes_the_low_pass_anchor(trained):
     assert torch.allclose(spectral.lowpass(x1, policy.config.cutoff_k), x1, atol=1e-5)
 
 
+@pytest.mark.learns
 def test_fullband_source_is_condition_dependent_and_full_band(trained):
     policy, _ = trained["resvla-fullband"]
     policy.eval()
@@ -215,6 +219,7 @@ def test_fullband_source_is_condition_dependent_and_full_band(trained):
     assert (intent.anchor - x1).pow(2).mean() < 0.25 * (x1.pow(2).mean() + 1.0)
 
 
+@pytest.mark.learns
 def test_save_and_reload(trained, tmp_path):
     for variant in NEW:
         policy, _ = trained[variant]
