@@ -94,7 +94,7 @@ def minilm() -> tuple[object, nn.Module]:
     state = load_file(os.path.join(path, "model.safetensors"))
     # A buffer old transformers saved and current ones rebuild; check it holds what they rebuild.
     position_ids = state.pop("embeddings.position_ids", None)
-    if position_ids is not None and not torch.equal(position_ids.reshape(-1), torch.arange(position_ids.numel())):
+    if position_ids is not None and not torch.equal(position_ids.reshape(-1), torch.arange(position_ids.numel(), device=position_ids.device)):
         raise UserError(f"{path}/model.safetensors has unexpected position ids")
     model.load_state_dict(state, strict=True)
     return tokenizer, model.eval()

@@ -150,3 +150,12 @@ def test_checkpoint_holds_only_what_trains_and_round_trips(policy, tmp_path):
     save_file(saved, str(tmp_path / WEIGHTS_FILE))
     with pytest.raises(UserError, match="other EfficientNet"):
         Policy.from_pretrained(tmp_path)
+
+
+def test_trainable_parameters_are_counted_on_the_meta_device():
+    # `--match-params` sizes an arm by building it on the meta device; the encoders' load checks once
+    # compared a loaded CPU tensor with a meta one there and raised NotImplementedError.
+    from resvla.policy.match import trainable_parameters
+
+    cfg = small_config()
+    assert trainable_parameters(cfg) == sum(p.numel() for p in Policy(cfg).parameters() if p.requires_grad)
