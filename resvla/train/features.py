@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from resvla.common.digest import file_sha256
+from resvla.common.heartbeat import Heartbeat, rate_eta
 from resvla.common.images import resize_like_policy
 from resvla.config import ConfigError
 from resvla.errors import UserError
@@ -162,6 +163,7 @@ class FeatureCache:
         device = next(backbone.parameters()).device
         loader = DataLoader(frames, batch_size=batch_size, shuffle=False, num_workers=num_workers)
         parts: dict[str, list[torch.Tensor]] = {}
+        beat, done = Heartbeat(bars=progress), 0  # a line a minute where the bar does not show (a log file)
         try:
             for batch in tqdm(loader, desc="caching frozen features", unit="batch", disable=None if progress else True):
                 images = {
@@ -171,6 +173,10 @@ class FeatureCache:
                 out = backbone.precompute(images, list(batch.get(TASK, [""] * len(next(iter(images.values()))))))
                 for name, t in out.items():
                     parts.setdefault(name, []).append(t.cpu())
+                done += len(next(iter(out.values())))
+                if beat.due():
+                    beat.say(f"caching frozen features: {done}/{len(frames)} frames · "
+                             f"{rate_eta(done, len(frames), beat.elapsed(), 'frame')}")
         finally:
             backbone.train(was_training)
         if not parts:
