@@ -8,7 +8,7 @@ quickstart: setup
 	.venv/bin/resvla quickstart
 
 test: setup
-	.venv/bin/ruff check resvla
+	.venv/bin/ruff check resvla scripts
 	.venv/bin/python -m pytest -q
 
 # The core concepts alone (math, anchor, normalizer, presets, the variant table, the policy's
@@ -49,7 +49,7 @@ lerobot-venv:
 	bash scripts/setup-lerobot.sh .venv-lerobot
 
 lint: setup
-	.venv/bin/ruff check resvla
+	.venv/bin/ruff check resvla scripts
 
 bench: setup
 	.venv/bin/resvla bench

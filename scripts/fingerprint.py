@@ -16,8 +16,9 @@ import torch
 try:  # the layout after the architecture change
     from resvla.policy import Policy, make_config
 except ImportError:  # the flat layout before it
-    from resvla.policy import Policy
     from resvla.policy_config import make_config
+
+    from resvla.policy import Policy
 
 T, D, S = 16, 2, 3
 INSTRUCTIONS = ["move to the left", "move to the right", "go up then down"]
