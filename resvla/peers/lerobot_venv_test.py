@@ -3,13 +3,15 @@ dataset that our writer made (`resvla collect`), served by the adapter from the 
 evaluated by `resvla eval --policy ws://…`; and the adapter's chunk checked against LeRobot's own
 `select_action` queue. Then the state-only path the peer tables use: `split_state.py` on a 39-d dataset,
 `lerobot_fit.py` (LeRobot's policies in our batch loop, checked against LeRobotDataset at its start), served
-and evaluated the same way. Runs only with -m slow and a LeRobot venv made by scripts/setup-lerobot.sh: its
+and evaluated the same way; and `lerobot_fit.py` on an ALOHA dataset with a camera (its pixels checked too).
+Runs only with -m slow and a LeRobot venv made by scripts/setup-lerobot.sh: its
 interpreter $RESVLA_LEROBOT_PYTHON, else .venv-lerobot/bin/python (as resvla/data/lerobot_check_test.py)."""
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import socket
 import subprocess
@@ -180,3 +182,28 @@ def test_state_only_peer_split_fitted_served_and_evaluated(kind, tmp_path):
                      "--workers", "1", "--max-steps", "20", "--out", str(out), "--no-progress"]) == 0
     records = read_jsonl(out / "episodes.jsonl")
     assert len(records) == 2 and all(r["policy_calls"] >= 5 for r in records), records  # 20 steps, chunks of 4
+
+
+def test_act_fitted_on_camera_images(tmp_path):
+    """lerobot_fit on a dataset with a camera: its images decoded once, checked bit for bit against LeRobotDataset."""
+    src = tmp_path / "aloha"
+    assert main(["collect", "--suite", "aloha-transfer-cube", "--episodes-per-task", "2", "--workers", "1",
+                 "--camera", "top", "--image-size", "32", "--out", str(src), "--no-progress"]) == 0
+    fit = tmp_path / "fit"
+    done = subprocess.run([PYTHON, "-m", "resvla.peers.lerobot_fit", "act", *FIT["act"],
+                           "pretrained_backbone_weights=null", "--dataset", str(src), "--out", str(fit),
+                           "--steps", "2", "--batch-size", "2"],
+                          env=_venv_env(), capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    checked = next(line for line in done.stdout.splitlines() if "batch check against LeRobotDataset passed" in line)
+    assert "observation.images.top" in checked, checked
+    assert (fit / "pretrained_model" / "model.safetensors").is_file()
+    assert math.isfinite(json.loads((fit / "fit.json").read_text())["final_loss"])
+
+    refused = subprocess.run([PYTHON, "-m", "resvla.peers.lerobot_fit", "act", *FIT["act"],
+                              "pretrained_backbone_weights=ResNet18_Weights.IMAGENET1K_V1", "--dataset", str(src),
+                              "--out", str(tmp_path / "refused"), "--steps", "1"],
+                             env={**_venv_env(), "TORCH_HOME": str(tmp_path / "torch")}, capture_output=True,
+                             text=True, timeout=900)
+    assert refused.returncode == 2 and "pretrained_backbone_weights=null" in refused.stderr, refused.stderr[-3000:]
+    assert "Traceback" not in refused.stderr and not (tmp_path / "refused").exists()
