@@ -408,6 +408,10 @@ def run(args: argparse.Namespace) -> int:
         print(tc.format_keys(tc.config_keys(cfg)), end="")
         return 0
     if args.print_config:
+        if cfg.dataset and Path(cfg.dataset).is_dir():  # show what the dataset decides, as train() will use it
+            features = policy_features(cfg, open_dataset(cfg, ()))
+            refuse_overridden_features(cfg.policy, features, cfg.dataset)
+            cfg = dataclasses.replace(cfg, policy=with_values(cfg.policy, **features))
         print(json.dumps(to_dict(cfg), indent=2))
         return 0
     record = train(cfg, resume=args.resume, progress=not args.no_progress)

@@ -746,3 +746,10 @@ def test_norm_stats_json_beside_each_checkpoint_equals_the_policy_buffers(datase
     np.testing.assert_allclose(stats["action"]["q01"], np.asarray(data["action"]["q01"]).reshape(-1), rtol=1e-6)
     np.testing.assert_allclose(stats["observation.state"]["std"],
                                np.asarray(data["observation.state"]["std"]).reshape(-1), rtol=1e-6)
+
+
+def test_print_config_shows_what_the_dataset_decides(capsys, dataset):
+    # the dims and cameras come from the dataset at train time; --print-config once printed the defaults (4-D)
+    wider = write_dataset(dataset.parent / "wider6", episodes=2, action_dim=6)
+    cfg = _printed_config(capsys, "--dataset", str(wider))
+    assert cfg["policy"]["action_dim"] == 6 and cfg["policy"]["image_keys"] != []
