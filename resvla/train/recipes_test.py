@@ -90,3 +90,12 @@ def test_a_recipes_pi0_arm_is_matched_to_resvla_by_default(tmp_path, capsys):
     # without a recipe nothing is matched unless asked
     assert cli_main(["train", "--variant", "pi0", "--print-config"]) == 0
     assert "match:" not in capsys.readouterr().err
+
+
+def test_the_aloha_cpu_recipe_is_the_measured_setting():
+    cfg = tc.build_config(None, [], recipe=recipes.recipe_overrides("aloha-frozen-cpu"))
+    p = cfg.policy
+    assert (p.backbone.name, p.chunk_size, p.n_action_steps, cfg.steps) == ("frozen", 50, 25, 8000)
+    assert cfg.image_keys == ("observation.images.top", "observation.images.left_wrist",
+                              "observation.images.right_wrist")
+    assert (cfg.optim.lr_heads, cfg.optim.warmup_steps) == (1e-3, 300)
