@@ -14,6 +14,9 @@ The cache (`$RESVLA_MESH_CACHE`, default `~/.cache/resvla/meshes`) holds `<sha25
 ratio>-v<VERSION>.msh` (MuJoCo's binary mesh format: vertices, texture coordinates, faces) beside a
 `.sha256` file with the digest of that .msh. An entry whose digest does not match (truncated, overwritten) is
 rebuilt with a one-line warning, never used. A changed source mesh has another digest, so another entry.
+An entry is checked and built under a blocking lock on the cache (`.lock`, `fcntl.flock`): `resvla collect`'s
+workers start on the same meshes at once, and without it one saw the other's entry before its digest was
+written and rebuilt it as corrupt (measured: three such warnings in the first minute of a 2-worker collection).
 
 The mesh readers are hand-written (no mesh I/O library is a dependency; the formats are simple): binary STL,
 OBJ (`v`, `vt`, polygon `f`, triangulated as a fan), and MuJoCo's .msh.
@@ -21,6 +24,8 @@ OBJ (`v`, `vt`, polygon `f`, triangulated as a fan), and MuJoCo's .msh.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import io
 import math
@@ -175,19 +180,32 @@ def simplified_file(source: str | Path, ratio: float = RATIO, cache: str | Path 
     cache = Path(cache) if cache is not None else cache_dir()
     path = cache / entry_name(file_sha256(source), ratio)
     digest_file = path.with_name(path.name + ".sha256")
-    if path.exists() or digest_file.exists():
-        try:
-            if file_sha256(path) == digest_file.read_text().strip():
-                return path
-        except OSError:
-            pass
-        warnings.warn(f"mesh cache entry {path} is corrupt (its digest does not match); rebuilding it",
-                      RuntimeWarning, stacklevel=2)
-    data = msh_bytes(*decimate(*read_mesh(source), ratio))
-    cache.mkdir(parents=True, exist_ok=True)
-    write_atomically(path, lambda f: f.write(data))
-    write_atomically(digest_file, lambda f: f.write(hashlib.sha256(data).hexdigest().encode() + b"\n"))
+    with _cache_lock(cache):
+        if path.exists() or digest_file.exists():
+            try:
+                if file_sha256(path) == digest_file.read_text().strip():
+                    return path
+            except OSError:
+                pass
+            warnings.warn(f"mesh cache entry {path} is corrupt (its digest does not match); rebuilding it",
+                          RuntimeWarning, stacklevel=2)
+        data = msh_bytes(*decimate(*read_mesh(source), ratio))
+        write_atomically(path, lambda f: f.write(data))
+        write_atomically(digest_file, lambda f: f.write(hashlib.sha256(data).hexdigest().encode() + b"\n"))
     return path
+
+
+@contextlib.contextmanager
+def _cache_lock(cache: Path):
+    """Exclusive and blocking: one process at a time checks or builds an entry (the module docstring says why).
+    The kernel drops a flock when its holder dies, so a crashed build never leaves the cache locked."""
+    cache.mkdir(parents=True, exist_ok=True)
+    fd = os.open(cache / ".lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 # --- the model XML --------------------------------------------------------------------------------------------

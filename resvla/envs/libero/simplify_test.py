@@ -3,6 +3,7 @@
 import inspect
 import os
 import sys
+import threading
 import warnings
 import xml.etree.ElementTree as ET
 
@@ -100,6 +101,37 @@ def test_corrupt_entry_is_rebuilt_never_used(meshes, damage):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         simplify.simplified_file(src, cache=cache)  # repaired: no warning
+
+
+def test_two_builders_at_once_see_no_corruption(meshes, monkeypatch):
+    """`resvla collect`'s workers build the same entry at the same moment: the second waits for the first's entry
+    and its digest (before the cache lock it read the entry without its digest and rebuilt it as corrupt)."""
+    src, cache = meshes / "s.obj", meshes / "cache"
+    entry_written, go_on = threading.Event(), threading.Event()
+    real = simplify.write_atomically
+
+    def slow(path, write):  # the first build pauses between its entry and its digest
+        real(path, write)
+        if path.suffix == ".msh" and not entry_written.is_set():
+            entry_written.set()
+            go_on.wait(5)
+
+    monkeypatch.setattr(simplify, "write_atomically", slow)
+    got = []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        first = threading.Thread(target=lambda: got.append(simplify.simplified_file(src, cache=cache)))
+        first.start()
+        assert entry_written.wait(5)
+        second = threading.Thread(target=lambda: got.append(simplify.simplified_file(src, cache=cache)))
+        second.start()
+        second.join(0.5)  # without the lock it would have warned and rebuilt by now
+        go_on.set()
+        first.join(5)
+        second.join(5)
+    assert [str(w.message) for w in caught if "corrupt" in str(w.message)] == []
+    assert len(got) == 2 and got[0] == got[1] and simplify.file_sha256(got[0]) == got[0].with_name(
+        got[0].name + ".sha256").read_text().strip()
 
 
 MODEL = """<mujoco><compiler inertiagrouprange="0 0"/>
