@@ -34,6 +34,10 @@ def test_the_libero_recipes_hold_the_papers_settings():
         (1e-4, 1e-5, 1e-8, 5000)
     cpu = tc.build_config(None, [], recipe=recipes.recipe_overrides("libero-privileged-cpu"))
     assert cpu.image_keys == () and (cpu.policy.hidden, cpu.policy.backbone.width, cpu.policy.chunk_size) == (128, 64, 8)
+    pix = tc.build_config(None, [], recipe=recipes.recipe_overrides("libero-frozen-cpu"))
+    assert (pix.policy.backbone.name, pix.policy.backbone.frozen.image_resolution, pix.image_keys) == \
+        ("frozen", 128, cfg.image_keys)  # both cameras, read at the resolution they are collected at
+    assert (pix.policy.chunk_size, pix.policy.n_action_steps, pix.policy.hidden, pix.steps) == (8, 5, 128, 3000)
     gpu = tc.build_config(None, [], recipe=recipes.recipe_overrides("libero-qwen-gpu"))
     assert gpu.policy.backbone.name == "qwen-vl" and gpu.precision == "bf16" and gpu.policy.chunk_size == 8
     assert not recipes.RECIPES["libero-qwen-gpu"].runs_here
