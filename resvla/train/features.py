@@ -17,16 +17,22 @@ A cache whose key differs is rebuilt, never reused. Layout:
 where the 12 hex digits hash the dataset's path and the encoder identity, so caches of
 different encoder settings live side by side and a changed dataset replaces its own.
 
+A build holds `<cache_dir>/.<dataset name>-<12 hex>.lock`: a second process asking for the same cache meanwhile
+says it waits, waits, and loads the finished cache instead of computing it again.
+
 Caching and image augmentation exclude each other (augmented pixels have no cached
 features): `check_cache_settings` says so as a ConfigError.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -62,6 +68,24 @@ def check_cache_settings(policy_config, augment: bool) -> None:
             "image augmentation and the frozen backbone's feature cache exclude each other (cached features "
             "come from unaugmented frames): turn augmentation off, or set policy.backbone.frozen.feature_cache=false"
         )
+
+
+@contextlib.contextmanager
+def _build_lock(path: Path):
+    """Exclusive and blocking, per cache: two trainings started at once on one new dataset both built its cache
+    (measured: 18 min of a core each for 21 619 two-camera LIBERO frames, the second result thrown away). The
+    kernel drops a flock when its holder dies, so a killed build leaves nothing locked."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path.parent / f".{path.name}.lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"feature cache {path}: another process is building it; waiting for it", file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def dataset_fingerprint(root: str | Path) -> str:
@@ -128,16 +152,20 @@ class FeatureCache:
         cached = cls._load(path, key)
         if cached is not None:
             return cached
-        info = root / "meta" / "info.json"
-        if info.is_file():
-            total = json.loads(info.read_text()).get("total_frames")
-            if total is not None and total != len(frames):
-                raise UserError(f"{root} has {total} frames, but the frame source given has {len(frames)}")
-        tensors = cls._compute(backbone, frames, batch_size, num_workers, progress)
-        meta = {"key": key, "version": CACHE_VERSION, "dataset": str(root), "encoder": identity,
-                "num_frames": len(frames), "names": sorted(tensors)}
-        cls._write(path, tensors, meta)
-        return cls(tensors, path, key, built=True)
+        with _build_lock(path):  # a second run on the same new dataset waits, then loads what the first built
+            cached = cls._load(path, key)
+            if cached is not None:
+                return cached
+            info = root / "meta" / "info.json"
+            if info.is_file():
+                total = json.loads(info.read_text()).get("total_frames")
+                if total is not None and total != len(frames):
+                    raise UserError(f"{root} has {total} frames, but the frame source given has {len(frames)}")
+            tensors = cls._compute(backbone, frames, batch_size, num_workers, progress)
+            meta = {"key": key, "version": CACHE_VERSION, "dataset": str(root), "encoder": identity,
+                    "num_frames": len(frames), "names": sorted(tensors)}
+            cls._write(path, tensors, meta)
+            return cls(tensors, path, key, built=True)
 
     @classmethod
     def _load(cls, path: Path, key: str) -> FeatureCache | None:

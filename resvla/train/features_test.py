@@ -3,6 +3,7 @@ hit afterwards, rebuilt when the data or the encoder setting changes, and equal 
 features computed from the images."""
 
 import json
+import threading
 
 import numpy as np
 import pytest
@@ -70,6 +71,42 @@ def test_cache_is_built_then_hit_then_rebuilt_when_stale(dataset, policy, tmp_pa
     assert not torch.equal(c2.tensors["cam"][13], c1.tensors["cam"][13])
     meta = json.loads((c2.path / "meta.json").read_text())
     assert meta["key"] == c2.key and meta["num_frames"] == 20
+
+
+def test_a_second_build_of_the_same_cache_waits_and_loads_it(dataset, policy, tmp_path, capsys):
+    """Two trainings started at once on one new dataset: the second waits for the first's build, then loads it
+    (before the lock both computed every frame). The first build pauses on its first frame until the second has
+    asked."""
+    building, asked = threading.Event(), threading.Event()
+    frames = ChunkDataset(dataset, 4)
+
+    class Paused(torch.utils.data.Dataset):
+        def __len__(self):
+            return len(frames)
+
+        def __getitem__(self, i):
+            if i == 0:
+                building.set()  # the first holds the lock now
+                asked.wait(5)
+            return frames[i]
+
+    built = {}
+
+    def build(name, source):
+        built[name] = FeatureCache.build_or_load(dataset, policy.backbone, source, cache_dir=tmp_path, batch_size=8,
+                                                 progress=False).built
+
+    first = threading.Thread(target=build, args=("first", Paused()))
+    first.start()
+    assert building.wait(30)
+    second = threading.Thread(target=build, args=("second", frames))
+    second.start()
+    second.join(1.0)  # without the lock it has built its own copy by now
+    asked.set()
+    first.join(30)
+    second.join(30)
+    assert built == {"first": True, "second": False}
+    assert "another process is building it; waiting for it" in capsys.readouterr().err
 
 
 def test_cached_items_train_like_images(dataset, policy, tmp_path):
