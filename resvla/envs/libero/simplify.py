@@ -199,8 +199,12 @@ def simplified_file(source: str | Path, ratio: float = RATIO, cache: str | Path 
 def _cache_lock(cache: Path):
     """Exclusive and blocking: one process at a time checks or builds an entry (the module docstring says why).
     The kernel drops a flock when its holder dies, so a crashed build never leaves the cache locked."""
-    cache.mkdir(parents=True, exist_ok=True)
-    fd = os.open(cache / ".lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        fd = os.open(cache / ".lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    except OSError:  # a read-only cache (shared, prebuilt) is only read: nothing is built there to guard
+        yield
+        return
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
         yield
