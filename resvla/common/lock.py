@@ -10,6 +10,9 @@ file names its holder (pid, host, command, start time); a second writer is refus
 a `UserError` that quotes it. The file itself is never deleted (deleting a flock file
 lets two processes hold locks on two different inodes), only emptied on release.
 
+`waiting_lock(path)` is the blocking kind, for work that a second process should wait for and then reuse
+(a cache entry being built) rather than be refused.
+
 flock is advisory and per host: it guards against a second `resvla` process, not against
 other programs, and on a network file system shared by several hosts it may not hold
 across them (the holder's host is in the message for that reason).
@@ -130,3 +133,20 @@ class DirLock:
     def __del__(self):  # an object dropped without release (a failed constructor): let go
         with contextlib.suppress(Exception):
             self.release()
+
+
+@contextlib.contextmanager
+def waiting_lock(path: str | Path, on_wait=None):
+    """Exclusive and blocking flock on the file `path` (created if missing); `on_wait()` is called once when
+    another holder makes it wait. The kernel drops it when its holder dies, so a killed holder locks nothing."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if on_wait is not None:
+                on_wait()
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)

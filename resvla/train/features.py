@@ -26,8 +26,6 @@ features): `check_cache_settings` says so as a ConfigError.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import hashlib
 import json
 import os
@@ -44,6 +42,7 @@ from tqdm import tqdm
 from resvla.common.digest import file_sha256
 from resvla.common.heartbeat import Heartbeat, rate_eta
 from resvla.common.images import resize_like_policy
+from resvla.common.lock import waiting_lock
 from resvla.config import ConfigError
 from resvla.errors import UserError
 from resvla.nn.backbone import FEATURE_PREFIX
@@ -68,24 +67,6 @@ def check_cache_settings(policy_config, augment: bool) -> None:
             "image augmentation and the frozen backbone's feature cache exclude each other (cached features "
             "come from unaugmented frames): turn augmentation off, or set policy.backbone.frozen.feature_cache=false"
         )
-
-
-@contextlib.contextmanager
-def _build_lock(path: Path):
-    """Exclusive and blocking, per cache: two trainings started at once on one new dataset both built its cache
-    (measured: 18 min of a core each for 21 619 two-camera LIBERO frames, the second result thrown away). The
-    kernel drops a flock when its holder dies, so a killed build leaves nothing locked."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path.parent / f".{path.name}.lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            print(f"feature cache {path}: another process is building it; waiting for it", file=sys.stderr, flush=True)
-            fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)
 
 
 def dataset_fingerprint(root: str | Path) -> str:
@@ -152,7 +133,11 @@ class FeatureCache:
         cached = cls._load(path, key)
         if cached is not None:
             return cached
-        with _build_lock(path):  # a second run on the same new dataset waits, then loads what the first built
+        # One build per cache at a time: two trainings started at once on one new dataset both built it
+        # (measured: 18 min of a core each for 21 619 two-camera LIBERO frames); the second now waits, then loads.
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with waiting_lock(path.parent / f".{path.name}.lock", on_wait=lambda: print(
+                f"feature cache {path}: another process is building it; waiting for it", file=sys.stderr, flush=True)):
             cached = cls._load(path, key)
             if cached is not None:
                 return cached

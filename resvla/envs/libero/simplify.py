@@ -25,7 +25,6 @@ OBJ (`v`, `vt`, polygon `f`, triangulated as a fan), and MuJoCo's .msh.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import io
 import math
@@ -38,6 +37,7 @@ import numpy as np
 
 from resvla.common.atomic import write_atomically
 from resvla.common.digest import file_sha256
+from resvla.common.lock import waiting_lock
 from resvla.errors import UserError
 
 RATIO = 0.1  # fraction of a mesh's faces kept (docs/libero.md measures it)
@@ -180,7 +180,12 @@ def simplified_file(source: str | Path, ratio: float = RATIO, cache: str | Path 
     cache = Path(cache) if cache is not None else cache_dir()
     path = cache / entry_name(file_sha256(source), ratio)
     digest_file = path.with_name(path.name + ".sha256")
-    with _cache_lock(cache):
+    with contextlib.ExitStack() as held:
+        try:  # one process at a time checks or builds an entry (the module docstring says why)
+            cache.mkdir(parents=True, exist_ok=True)
+            held.enter_context(waiting_lock(cache / ".lock"))
+        except OSError:  # a read-only cache (shared, prebuilt) is only read: nothing is built there to guard
+            pass
         if path.exists() or digest_file.exists():
             try:
                 if file_sha256(path) == digest_file.read_text().strip():
@@ -193,23 +198,6 @@ def simplified_file(source: str | Path, ratio: float = RATIO, cache: str | Path 
         write_atomically(path, lambda f: f.write(data))
         write_atomically(digest_file, lambda f: f.write(hashlib.sha256(data).hexdigest().encode() + b"\n"))
     return path
-
-
-@contextlib.contextmanager
-def _cache_lock(cache: Path):
-    """Exclusive and blocking: one process at a time checks or builds an entry (the module docstring says why).
-    The kernel drops a flock when its holder dies, so a crashed build never leaves the cache locked."""
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-        fd = os.open(cache / ".lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-    except OSError:  # a read-only cache (shared, prebuilt) is only read: nothing is built there to guard
-        yield
-        return
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)
 
 
 # --- the model XML --------------------------------------------------------------------------------------------
