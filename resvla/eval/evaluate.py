@@ -39,6 +39,7 @@ from resvla.eval.resolve import (
     EXPERT,
     env_settings_for,
     instructions_digest,
+    render_warning,
     resolve_policy,
     resolve_tasks,
     seen_camera,
@@ -79,6 +80,8 @@ def evaluate(policy, tasks: str | Sequence[str], episodes_per_task: int, *, nfe:
     try:
         # The inputs are checked before the lock creates the output directory: a refusal leaves nothing.
         settings = env_settings_for(resolved, task_list, env, videos=run.videos)
+        if (warning := render_warning(resolved, settings.render)) is not None:
+            print(warning, file=sys.stderr, flush=True)
         if lock is not None:
             lock.acquire()  # before episodes.jsonl is read: a second `eval --out` is refused, naming the first
         spec = WorkerSpec(

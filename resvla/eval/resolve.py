@@ -158,6 +158,45 @@ def instructions_digest(path: str | None) -> str | None:
     return hashlib.sha256(json.dumps(table, sort_keys=True).encode()).hexdigest()[:12]
 
 
+def trained_render(policy_dir: str | None) -> tuple[str, str] | None:
+    """(render, dataset) of the frames a checkpoint was trained on, when it can tell: its
+    training/state.json names the dataset (as given to `resvla train`, tried from here and beside the run
+    directory) and the dataset's meta/resvla.json says how `resvla collect` drew it (absent: the protocol's
+    frames). None when the checkpoint or the dataset cannot say (an exported checkpoint, a moved dataset)."""
+    from resvla.data.schema import RESVLA_PATH
+
+    if policy_dir is None:
+        return None
+    ckpt = Path(policy_dir)
+    try:
+        dataset = json.loads((ckpt / "training" / "state.json").read_text())["config"]["dataset"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not isinstance(dataset, str):
+        return None
+    for root in (Path(dataset), ckpt.parent.parent.parent / dataset):  # RUN/checkpoints/NAME → beside RUN
+        try:
+            meta = json.loads((root / RESVLA_PATH).read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(meta, dict):
+            return str(meta.get("render", "protocol")), dataset
+    return None
+
+
+def render_warning(resolved: ResolvedPolicy, render: str) -> str | None:
+    """One line when the evaluation draws frames another way than the policy's training data (a policy
+    trained on simplified renders, evaluated on the protocol's: a real but different number)."""
+    if resolved.config is None or not resolved.config.image_keys:
+        return None  # the frames do not reach the policy
+    found = trained_render(resolved.policy_dir)
+    if found is None or found[0] == render:
+        return None
+    trained, dataset = found
+    return (f"eval: the policy was trained on {trained} renders ({dataset}); this evaluation draws {render} "
+            f"frames (--render {trained} to match; the gap is a measurement of its own)")
+
+
 def seen_camera(resolved: ResolvedPolicy, settings: EnvSettings) -> str | None:
     """The camera counts as a setting only when the policy looks through it (not for videos)."""
     return settings.camera if resolved.config is not None and resolved.config.image_keys else None

@@ -99,3 +99,25 @@ def test_an_image_policy_of_another_simulators_camera_is_one_line_naming_it(tmp_
     code = cli.main(["eval", "--policy", str(ckpt), "--suite", "reach-v3", "--out", str(out), "--no-progress"])
     assert code == 2 and "camera 'image'" in one_error_line(capsys)
     assert not out.exists()
+
+
+def test_a_policy_evaluated_on_other_renders_than_it_trained_on_is_warned(tmp_path, monkeypatch):
+    """The run's training/state.json names its dataset; the dataset's meta/resvla.json says how it was drawn."""
+    from resvla.data.schema import RESVLA_PATH
+    from resvla.eval.resolve import render_warning
+    from resvla.train.trainer import train
+    from resvla.train.trainer_test import config, write_dataset
+
+    monkeypatch.chdir(tmp_path)  # the dataset as given to `resvla train`: a relative path
+    write_dataset(Path("toy"))
+    train(config(Path("toy"), Path("run"), "checkpoint_every=2", steps=2), progress=False)
+    resolved = resolve_policy("run")
+    assert render_warning(resolved, "protocol") is None  # no record: the protocol's frames, as collect writes
+    (Path("toy") / RESVLA_PATH).write_text(json.dumps({"render": "simplified"}))
+    line = render_warning(resolved, "protocol")
+    assert line is not None and "trained on simplified renders (toy)" in line and "--render simplified" in line
+    assert render_warning(resolved, "simplified") is None
+    monkeypatch.chdir(Path("run"))  # evaluated from elsewhere: the dataset beside the run directory is found
+    assert "simplified" in render_warning(resolve_policy("."), "protocol")
+    Path("../toy").rename("../moved")
+    assert render_warning(resolve_policy("."), "protocol") is None  # the data cannot say: nothing claimed
