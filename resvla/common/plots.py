@@ -82,7 +82,9 @@ def nfe_figure(rows: Sequence[dict], path: str | Path | None = None,
 
 def bar_figure(rows: Sequence[dict], path: str | Path | None = None, title: str = "Success",
                reference: float | None = None, reference_label: str = "chance") -> Figure:
-    """Success per policy as bars with 95 % CI whiskers; optional horizontal reference line (e.g. chance)."""
+    """Success per policy as bars with 95 % CI whiskers; optional horizontal reference line (e.g. chance).
+    A row with `seed_rates` of several training seeds also shows each seed's rate as a dot on its bar: the
+    pooled whisker is over episodes, and the dots show how far apart the training runs were."""
     fig = Figure(figsize=(6.4, 4.0), layout="constrained")
     ax = fig.add_subplot()
     labels = [r["label"] for r in rows]
@@ -90,10 +92,15 @@ def bar_figure(rows: Sequence[dict], path: str | Path | None = None, title: str 
     err = [[y - r["ci_low"] for y, r in zip(ys, rows)], [r["ci_high"] - y for y, r in zip(ys, rows)]]
     ax.bar(range(len(rows)), ys, yerr=err, capsize=4, color=[colour(i) for i in range(len(rows))],
            alpha=0.8, label="success")
+    seeded = [(i, rates) for i, r in enumerate(rows) if len(rates := r.get("seed_rates") or ()) > 1]
+    for n, (i, rates) in enumerate(seeded):
+        offsets = [i + 0.25 * (j / max(len(rates) - 1, 1) - 0.5) for j in range(len(rates))]
+        ax.scatter(offsets, rates, color="black", s=18, zorder=3, label="one training seed" if n == 0 else None)
     ax.set_xticks(range(len(rows)), labels, rotation=15, ha="right")
     if reference is not None:
         ax.axhline(reference, color="black", linestyle=":", label=reference_label)
-        ax.legend(loc="upper right")
+    if reference is not None or seeded:
+        ax.legend(loc="lower right" if seeded else "upper right")
     ax.set(ylabel="success rate", ylim=(0, 1.05), title=title)
     ax.grid(axis="y", alpha=0.3)
     if path is not None:

@@ -55,3 +55,15 @@ def test_bar_figure_draws_the_reference_line():
     bars = [c for c in ax.containers if hasattr(c, "patches")]
     assert [p.get_height() for p in bars[0].patches] == [0.8, 0.3]
     assert any(list(line.get_ydata()) == [0.25, 0.25] for line in ax.get_lines())
+
+
+def test_bar_figure_shows_each_training_seed_as_a_dot():
+    rows = [{"label": "a", "success": 0.8, "ci_low": 0.7, "ci_high": 0.9, "seed_rates": [0.7, 0.9, 0.8]},
+            {"label": "b", "success": 0.3, "ci_low": 0.2, "ci_high": 0.4, "seed_rates": [0.3]}]  # one seed: no dot
+    ax = plots.bar_figure(rows).axes[0]
+    from matplotlib.collections import PathCollection
+
+    (dots,) = [c for c in ax.collections if isinstance(c, PathCollection)]  # the whiskers are a LineCollection
+    assert sorted(dots.get_offsets()[:, 1].tolist()) == [0.7, 0.8, 0.9]
+    assert all(-0.5 < x < 0.5 for x in dots.get_offsets()[:, 0])  # on bar a
+    assert "one training seed" in [t.get_text() for t in ax.get_legend().get_texts()]
