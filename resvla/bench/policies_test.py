@@ -66,14 +66,18 @@ def test_overrides_are_train_names_and_the_old_short_ones_are_deprecated(capsys)
             bench.policy_overrides(bad)
 
 
-def test_more_integration_steps_take_longer(tmp_path):
-    """NFE 8 does 8 expert passes, NFE 1 one: the measured latencies must show it."""
+def test_more_integration_steps_do_more_work(tmp_path):
+    """NFE 8 does 8 expert passes, NFE 1 one: each NFE gets its latency row, and the call it times counts more
+    than twice the FLOPs at NFE 8 (counted, not timed: a timing assertion fails on a loaded machine, and the
+    benchmark's table is where speed is read)."""
     root = bench.build_dataset(tmp_path / "ds", episodes=2, length=20)
     ds = ChunkDataset(root, 16)
     policy = bench.make_policy("pi0", "default", ds, TINY)
-    rows = bench.latency_rows(policy, "pi0", ds, [1, 8], [1], repeats=7, warmup=2)
-    ms = {r["nfe"]: r["ms_median"] for r in rows}
-    assert ms[8] > 2 * ms[1]
+    rows = bench.latency_rows(policy, "pi0", ds, [1, 8], [1], repeats=2, warmup=1)
+    assert [r["nfe"] for r in rows] == [1, 8] and all(r["ms_median"] > 0 for r in rows)
+    batch = bench.first_batch(ds, 1)
+    flops = {nfe: bench.count_flops(lambda n=nfe: policy.sample(batch, nfe=n)) for nfe in (1, 8)}
+    assert flops[8] > 2 * flops[1] > 0
 
 
 def test_compile_adds_interleaved_compiled_arms_for_latency_only(tmp_path):
