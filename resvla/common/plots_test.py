@@ -58,11 +58,11 @@ def test_bar_figure_draws_the_reference_line():
 
 
 def test_bar_figure_shows_each_training_seed_as_a_dot():
+    from matplotlib.collections import PathCollection
+
     rows = [{"label": "a", "success": 0.8, "ci_low": 0.7, "ci_high": 0.9, "seed_rates": [0.7, 0.9, 0.8]},
             {"label": "b", "success": 0.3, "ci_low": 0.2, "ci_high": 0.4, "seed_rates": [0.3]}]  # one seed: no dot
     ax = plots.bar_figure(rows).axes[0]
-    from matplotlib.collections import PathCollection
-
     (dots,) = [c for c in ax.collections if isinstance(c, PathCollection)]  # the whiskers are a LineCollection
     assert sorted(dots.get_offsets()[:, 1].tolist()) == [0.7, 0.8, 0.9]
     assert all(-0.5 < x < 0.5 for x in dots.get_offsets()[:, 0])  # on bar a
