@@ -161,9 +161,9 @@ def instructions_digest(path: str | None) -> str | None:
 def trained_render(policy_dir: str | None) -> tuple[str, str] | None:
     """(render, dataset) of the frames a checkpoint was trained on, when it can tell: its
     training/state.json names the dataset (as given to `resvla train`, tried from here and beside the run
-    directory) and the dataset's meta/resvla.json says how `resvla collect` drew it (absent: the protocol's
-    frames). None when the checkpoint or the dataset cannot say (an exported checkpoint, a moved dataset)."""
-    from resvla.data.schema import RESVLA_PATH
+    directory) and the dataset's record (`read_resvla_meta`) says how `resvla collect` drew it (absent: the
+    protocol's frames). None when the checkpoint or the dataset cannot say (an exported checkpoint, a moved dataset)."""
+    from resvla.data.reader import read_resvla_meta
 
     if policy_dir is None:
         return None
@@ -175,12 +175,11 @@ def trained_render(policy_dir: str | None) -> tuple[str, str] | None:
     if not isinstance(dataset, str):
         return None
     for root in (Path(dataset), ckpt.parent.parent.parent / dataset):  # RUN/checkpoints/NAME → beside RUN
-        try:
-            meta = json.loads((root / RESVLA_PATH).read_text())
-        except (OSError, ValueError):
+        try:  # meta/resvla.json, or an older dataset's info.json block; not a dataset here: try the next
+            meta = read_resvla_meta(root)
+        except UserError:
             continue
-        if isinstance(meta, dict):
-            return str(meta.get("render", "protocol")), dataset
+        return str(meta.get("render", "protocol")), dataset
     return None
 
 
