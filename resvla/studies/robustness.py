@@ -383,7 +383,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes-per-task", type=int, default=20,
                         help="episodes per task and condition, on the fixed evaluation seeds (default: 20)")
     parser.add_argument("--perturb", default=None, metavar="SPEC",
-                        help=f"axes to run, e.g. 'camera=2,light' (default: all seven at their defaults): {axes}")
+                        help=f"axes to run, e.g. 'camera=2,light' (default: all seven at their defaults), run and "
+                             f"tabled in the order listed here whatever the order given: {axes}")
     parser.add_argument("--severity", type=int, nargs="+", default=None, metavar="K",
                         help="run every axis of --perturb at each of these severities instead (a sweep)")
     parser.add_argument("--pro", default=None, metavar="VARIANTS",

@@ -60,7 +60,13 @@ def frames_rendered() -> int:
 
 def _close_open_envs() -> None:
     for env in list(_OPEN):
-        env.close()
+        try:
+            env.close()
+        except Exception:  # noqa: BLE001 - at exit only
+            # Another library's exit handler terminated the EGL display first (robosuite registers one
+            # when it makes its first context, which can come after ours): the context is gone with it.
+            # Drop the renderer's handles so MuJoCo's finalizers do not try again and print tracebacks.
+            env._abandon_renderer()
 
 
 def _fast_rendering(model: mujoco.MjModel) -> None:
@@ -230,6 +236,15 @@ class MetaWorldEnv(gym.Env):
             self._renderer = None
             _OPEN.discard(self)
         self._env.close()
+
+    def _abandon_renderer(self) -> None:
+        """Forget the GL context without freeing it (its display is already terminated; process exit)."""
+        renderer, self._renderer = self._renderer, None
+        _OPEN.discard(self)
+        if renderer is not None:
+            if renderer._gl_context is not None:
+                renderer._gl_context._context = None
+            renderer._gl_context = renderer._mjr_context = None
 
     # --- resvla extras ---------------------------------------------------------------
     def expert_action(self) -> np.ndarray:
