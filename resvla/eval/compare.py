@@ -91,13 +91,24 @@ def seed_interval(a: np.ndarray, b: np.ndarray, reps: int = 4000, seed: int = 0)
     return float(lo), float(hi)
 
 
+def _why_unshared(ref_label: str, ref: list[Run], label: str, other: list[Run]) -> str:
+    """Episodes pair only under the same perturbation: say so when that, not the seeds, is what differs."""
+    conditions = [{k[2] for r in runs for k in r} for runs in (ref, other)]
+    episodes = [{k[:2] for r in runs for k in r} for runs in (ref, other)]
+    if episodes[0] & episodes[1] and not conditions[0] & conditions[1]:
+        names = [", ".join(sorted("unperturbed" if c == "null" else json.loads(c) for c in cs)) for cs in conditions]
+        return (f"{ref_label} ({names[0]}) and {label} ({names[1]}) share their seeds but not a perturbation: "
+                "compare pairs policies under one condition; a policy's change under a perturbation is in "
+                "`resvla robustness`'s table")
+    return f"{ref_label} and {label} share no episode (task, seed): evaluate both on the same suite and seeds"
+
+
 def arm_difference(label: str, ref: list[Run], other: list[Run], ref_label: str) -> dict:
     """ref − other on the episodes every run of both arms shares: one seed each, Newcombe's paired interval
     over episodes; several, the seed interval (`seed_interval`), with the pooled one beside it."""
     shared = sorted(set.intersection(*(set(r) for r in ref + other)))
     if not shared:
-        raise UserError(f"{ref_label} and {label} share no episode (task, seed): evaluate both on the same suite "
-                        "and seeds")
+        raise UserError(_why_unshared(ref_label, ref, label, other))
     a = np.array([[r[s] for s in shared] for r in ref], dtype=float)
     b = np.array([[r[s] for s in shared] for r in other], dtype=float)
     out = {"label": label, "n": len(shared), "seeds": [len(ref), len(other)],

@@ -6,11 +6,11 @@ from resvla.errors import UserError
 from resvla.eval import compare as cmp
 
 
-def _write(path, outcomes, task="t/0"):
+def _write(path, outcomes, task="t/0", perturb=None):
     path.mkdir()
     with open(path / "episodes.jsonl", "w") as f:
         for seed, ok in enumerate(outcomes):
-            f.write(json.dumps({"task": task, "episode": seed, "seed": seed, "success": ok, "perturb": None}) + "\n")
+            f.write(json.dumps({"task": task, "episode": seed, "seed": seed, "success": ok, "perturb": perturb}) + "\n")
     return path
 
 
@@ -54,6 +54,11 @@ def test_bad_input_is_one_line(tmp_path):
     b = _write(tmp_path / "b", [True], task="y/0")
     with pytest.raises(UserError, match="share no episode"):
         cmp.compare([cmp.load(a), cmp.load(b)], ["a", "b"])
+    # the same seeds under two perturbations (a robustness study's cells) do not pair; the error says why
+    none = _write(tmp_path / "none", [True], task="x/0")
+    layout = _write(tmp_path / "layout", [False], task="x/0", perturb="layout=3")
+    with pytest.raises(UserError, match=r"none \(unperturbed\) and layout \(layout=3\) share their seeds but not a "):
+        cmp.compare([cmp.load(none), cmp.load(layout)], ["none", "layout"])
     with pytest.raises(UserError, match="--labels"):
         cmp.run(cmp_args([str(a), str(b)], "only-one"))
 

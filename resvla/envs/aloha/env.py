@@ -19,9 +19,7 @@ the episode (~0.4 s; transfer cube in the mocap env, insertion closed loop in a 
 
 from __future__ import annotations
 
-import atexit
 import string
-import weakref
 
 import gymnasium as gym
 import mujoco  # headless: resvla/__init__.py chose MUJOCO_GL before this import
@@ -31,15 +29,10 @@ from gymnasium import spaces
 from resvla.envs.aloha import expert, sim, tasks
 from resvla.envs.aloha.simulator import CAMERAS, FPS, MAX_EPISODE_STEPS
 from resvla.envs.protocol import IMAGE_PREFIX, STATE, EnvSettings
+from resvla.envs.renderer import close_renderer, fast_rendering, open_renderer
 from resvla.errors import UserError
 
 STATE_DIM = ACTION_DIM = 14
-_OPEN: weakref.WeakSet = weakref.WeakSet()
-
-
-def _close_open_envs() -> None:
-    for env in list(_OPEN):
-        env.close()
 
 
 def check_settings(settings: EnvSettings) -> None:
@@ -124,9 +117,8 @@ class AlohaEnv(gym.Env):
 
     def close(self):
         if self._renderer is not None:
-            self._renderer.close()
+            close_renderer(self._renderer)
             self._renderer = None
-            _OPEN.discard(self)
 
     # --- resvla extras ---------------------------------------------------------------
     def expert_action(self) -> np.ndarray:
@@ -155,19 +147,10 @@ class AlohaEnv(gym.Env):
     def _render(self, camera: str) -> np.ndarray:
         if self._renderer is None:
             model = self._env.physics.model.ptr
-            # As the Meta-World env does: no shadow map, multisampling or reflections (measured 6.5x faster
-            # on a CPU renderer, 68 → 10.5 ms/step at 224 px; frames lose gym-aloha's shadows).
-            model.vis.quality.shadowsize = 0
-            model.vis.quality.offsamples = 0
-            model.light_castshadow[:] = 0
-            model.mat_reflectance[:] = 0
+            fast_rendering(model)  # frames lose gym-aloha's shadows
             model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.image_size)
             model.vis.global_.offheight = max(model.vis.global_.offheight, self.image_size)
-            self._renderer = mujoco.Renderer(model, self.image_size, self.image_size)
-            if not _OPEN:
-                atexit.unregister(_close_open_envs)
-                atexit.register(_close_open_envs)
-            _OPEN.add(self)
+            self._renderer = open_renderer(model, self.image_size, self.image_size)
         self._renderer.update_scene(self._env.physics.data.ptr, camera=camera)
         return self._renderer.render().copy()
 

@@ -19,10 +19,8 @@ stops; demonstrations end there too); `truncated` after `max_episode_steps`.
 
 from __future__ import annotations
 
-import atexit
 import string
 import warnings
-import weakref
 from typing import Any
 
 import gymnasium as gym
@@ -34,6 +32,7 @@ from metaworld.policies import ENV_POLICY_MAP
 
 from resvla.envs.metaworld.instructions import instruction_for
 from resvla.envs.protocol import IMAGE_PREFIX, STATE, EnvSettings
+from resvla.envs.renderer import close_renderer, fast_rendering, open_renderer
 from resvla.errors import UserError
 
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
@@ -46,36 +45,12 @@ FPS = 80  # Meta-World's control rate: timestep 2.5 ms × frame_skip 5
 STATE_DIM = {"proprio": 4, "full": 39}  # by EnvSettings.state
 
 
-# Envs with an open GL context, closed at exit: MuJoCo's own finalizers would otherwise run
-# after EGL is torn down and print errors. Registered after the first context exists, so
-# that it runs before mujoco.egl's own exit handler (atexit runs last-registered first).
-_OPEN: weakref.WeakSet = weakref.WeakSet()
 _FRAMES = [0]  # frames rendered in this process (every env together)
 
 
 def frames_rendered() -> int:
     """Camera frames the Meta-World envs of this process have rendered so far (measurements, tests)."""
     return _FRAMES[0]
-
-
-def _close_open_envs() -> None:
-    for env in list(_OPEN):
-        try:
-            env.close()
-        except Exception:  # noqa: BLE001 - at exit only
-            # Another library's exit handler terminated the EGL display first (robosuite registers one
-            # when it makes its first context, which can come after ours): the context is gone with it.
-            # Drop the renderer's handles so MuJoCo's finalizers do not try again and print tracebacks.
-            env._abandon_renderer()
-
-
-def _fast_rendering(model: mujoco.MjModel) -> None:
-    """No shadow map, no multisampling, no reflections: ~10x faster, frames otherwise alike.
-    Must run before the first render context is made from `model`."""
-    model.vis.quality.shadowsize = 0
-    model.vis.quality.offsamples = 0
-    model.light_castshadow[:] = 0
-    model.mat_reflectance[:] = 0
 
 
 def _with_model_edit(cls: type, edit) -> type:
@@ -173,7 +148,7 @@ class MetaWorldEnv(gym.Env):
             scene.setup(env)
         del env.sawyer_observation_space  # cached with a zero goal box: recompute it
         env.max_path_length = self.max_episode_steps
-        _fast_rendering(env.model)
+        fast_rendering(env.model)
         self._env = env
         expert = ENV_POLICY_MAP[base]()
         self._expert = scene.wrap_expert(expert) if scene is not None else expert
@@ -232,19 +207,9 @@ class MetaWorldEnv(gym.Env):
 
     def close(self):
         if self._renderer is not None:
-            self._renderer.close()
+            close_renderer(self._renderer)
             self._renderer = None
-            _OPEN.discard(self)
         self._env.close()
-
-    def _abandon_renderer(self) -> None:
-        """Forget the GL context without freeing it (its display is already terminated; process exit)."""
-        renderer, self._renderer = self._renderer, None
-        _OPEN.discard(self)
-        if renderer is not None:
-            if renderer._gl_context is not None:
-                renderer._gl_context._context = None
-            renderer._gl_context = renderer._mjr_context = None
 
     # --- resvla extras ---------------------------------------------------------------
     def expert_action(self) -> np.ndarray:
@@ -302,11 +267,7 @@ class MetaWorldEnv(gym.Env):
 
     def _render(self, camera: str) -> np.ndarray:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self._env.model, self.image_size, self.image_size)
-            if not _OPEN:
-                atexit.unregister(_close_open_envs)
-                atexit.register(_close_open_envs)
-            _OPEN.add(self)
+            self._renderer = open_renderer(self._env.model, self.image_size, self.image_size)
         self._renderer.update_scene(self._env.data, camera=camera)
         _FRAMES[0] += 1
         img = self._renderer.render()

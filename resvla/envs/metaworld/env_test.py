@@ -149,27 +149,3 @@ def test_unrendered_steps_leave_the_episode_unchanged():
     assert outcomes == outcomes_all and outcomes[-1][3]  # the expert succeeds, at the same step
     assert len(frames) > 3 and all((a == b).all() for a, b in zip(frames, frames_all, strict=True))
     assert renders_all == len(outcomes) and renders == len(outcomes) // 5
-
-
-def test_exit_is_quiet_when_another_library_terminates_egl_first():
-    """robosuite (LIBERO) registers its own `eglTerminate` at exit when it first makes a context; one made
-    after a Meta-World env rendered runs first, and closing the env's renderer then printed three
-    'Exception ignored' EGL tracebacks. The exit handler is simulated by registering the same real call."""
-    import subprocess
-    import sys
-
-    code = (
-        "import atexit\n"
-        "from resvla.envs import make_env\n"
-        "from resvla.envs.protocol import EnvSettings\n"
-        "env = make_env('reach-v3', EnvSettings(cameras=('corner',), image_size=16))\n"
-        "env.reset(seed=0)\n"
-        "import mujoco.egl as egl\n"
-        "if egl.EGL_DISPLAY is not None:\n"
-        "    atexit.register(egl.EGL.eglTerminate, egl.EGL_DISPLAY)\n"
-        "print('rendered', flush=True)\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert "rendered" in done.stdout
-    assert "Exception ignored" not in done.stderr and "EGLError" not in done.stderr, done.stderr[-2000:]

@@ -9,7 +9,7 @@ Severity s (0–5), drawn per episode, applied to the MuJoCo model's lights and 
              `scene_centre`) turned by
              10°·s about a random axis, kept pointing downward
 Only `model.light_*` and `model.vis.headlight` change. Shadows are not varied: the env renders
-without a shadow map for speed (resvla.envs.metaworld.env._fast_rendering).
+without a shadow map for speed (resvla.envs.renderer.fast_rendering).
 """
 
 from __future__ import annotations
