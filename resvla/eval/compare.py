@@ -96,7 +96,7 @@ def _why_unshared(ref_label: str, ref: list[Run], label: str, other: list[Run]) 
     conditions = [{k[2] for r in runs for k in r} for runs in (ref, other)]
     episodes = [{k[:2] for r in runs for k in r} for runs in (ref, other)]
     if episodes[0] & episodes[1] and not conditions[0] & conditions[1]:
-        names = [", ".join(sorted("unperturbed" if c == "null" else json.loads(c) for c in cs)) for cs in conditions]
+        names = [", ".join(sorted("unperturbed" if c == "null" else str(json.loads(c)) for c in cs)) for cs in conditions]
         return (f"{ref_label} ({names[0]}) and {label} ({names[1]}) share their seeds but not a perturbation: "
                 "compare pairs policies under one condition; a policy's change under a perturbation is in "
                 "`resvla robustness`'s table")
