@@ -95,7 +95,8 @@ class PolicyConfig:
     quantile_clip: bool = False  # quantile features: clip the normalized values to [-1, 1] (the release)
     # The leak check's blind arm (docs/libero.md): when set, the policy reads this fixed string in place of
     # every instruction, in training and at inference. If such a policy scores as well as the one that reads
-    # the instructions, the observation (not the language) tells it what to do.
+    # the instructions, the observation (not the language) tells it what to do. The frozen backbone's feature
+    # cache holds image features only (the instruction is embedded at forward time), so a blind arm may use it.
     instruction: str | None = None
 
     # Networks (shared by every variant).
@@ -154,9 +155,6 @@ def validate(cfg: PolicyConfig) -> None:
         bad(f"need 1 ≤ n_action_steps ({cfg.n_action_steps}) ≤ chunk_size ({cfg.chunk_size})")
     if cfg.nfe < 1:
         bad(f"nfe must be ≥ 1, got {cfg.nfe}")
-    if cfg.instruction is not None and cfg.backbone.name == "frozen" and cfg.backbone.frozen.feature_cache:
-        bad("policy.instruction (a blind arm) with the frozen backbone needs policy.backbone.frozen.feature_cache="
-            "false: the feature cache holds the real instructions' embeddings")
     # Sizes: positive, and bounded, so that a hostile or mistyped config.json fails here, before the
     # policy is built (a hidden of 16384 over 64 blocks would allocate tens of GB first).
     limits = {"hidden": (1, 8192), "heads": (1, 256), "expert_depth": (1, 128), "anchor_depth": (1, 128),
