@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from datetime import timedelta
 
 import torch
@@ -42,6 +43,18 @@ def close_process_group() -> None:
 
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
+
+
+def end_launched_process(code: int) -> None:
+    """In a process of a multi-process launch (accelerate launch), end it now with `code`, skipping the
+    interpreter's teardown; a no-op in a single process. Measured (2026-12-25, 1 in 20 two-process CPU runs on a
+    loaded machine): after a finished run and `close_process_group`, rank 1 still aborted during that teardown
+    ("terminate called without an active exception", exit -6: a C++ thread destroyed while joinable), which
+    turned a finished run into a failed launch. Everything the run writes is closed by then."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
 
 
 def _allow_precision(mixed_precision: str) -> None:

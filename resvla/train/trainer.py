@@ -415,7 +415,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(to_dict(cfg), indent=2))
         return 0
     record = train(cfg, resume=args.resume, progress=not args.no_progress)
-    if record:
+    if record and engine.is_main_rank():
         print(f"step {record['step']}: loss {record['loss']:.4f}  ·  policy: {Path(cfg.out) / 'checkpoints' / 'last'}",
               file=sys.stderr)
+    engine.end_launched_process(0)
     return 0

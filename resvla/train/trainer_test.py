@@ -516,6 +516,7 @@ def test_identical_runs_write_identical_checkpoint_bytes(dataset, tmp_path):
 DRIVER = r'''
 import json, os, sys
 from resvla.train import config as tc
+from resvla.train import engine
 from resvla.train.trainer import Trainer
 for job in json.loads(sys.argv[1]):
     cfg = tc.build_config(None, job["overrides"], variant=job["variant"], dataset=job["dataset"], out=job["out"],
@@ -525,6 +526,8 @@ for job in json.loads(sys.argv[1]):
     with open(sys.argv[2] + "-" + os.environ.get("RANK", "0"), "a") as f:
         f.write(trainer.engine + "\n")
     del trainer
+engine.close_process_group()
+engine.end_launched_process(0)  # as `resvla train` ends a launched process (engine.py says why)
 '''
 
 ENGINE_COMMON = [*TINY_POLICY, "batch_size=8", "num_workers=0", "optim.warmup_steps=2", "log.every=1",
