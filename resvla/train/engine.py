@@ -35,10 +35,16 @@ def is_main_rank() -> bool:
     return int(os.environ.get("RANK", "0")) == 0
 
 
+def is_launched() -> bool:
+    """One of several processes of a launch (accelerate launch / torchrun), known before accelerate starts."""
+    return int(os.environ.get("WORLD_SIZE", "1")) > 1
+
+
 def close_process_group() -> None:
     """A multi-process run (accelerate launch) tears its process group down itself: left to interpreter exit,
     gloo's threads were destroyed while joinable and one rank aborted ("terminate called without an active
-    exception", exit -6) after a finished run, seen once in CI on a loaded machine (2026-12-22)."""
+    exception", exit -6) after a finished run, seen once in CI on a loaded machine (2026-12-22). Destroying
+    the group did not end those aborts; `end_launched_process` does (it skips the teardown)."""
     import torch.distributed as dist
 
     if dist.is_available() and dist.is_initialized():
@@ -51,7 +57,7 @@ def end_launched_process(code: int) -> None:
     loaded machine): after a finished run and `close_process_group`, rank 1 still aborted during that teardown
     ("terminate called without an active exception", exit -6: a C++ thread destroyed while joinable), which
     turned a finished run into a failed launch. Everything the run writes is closed by then."""
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+    if is_launched():
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
@@ -63,7 +69,7 @@ def _allow_precision(mixed_precision: str) -> None:
     from accelerate.state import AcceleratorState
 
     held = AcceleratorState._shared_state.get("_mixed_precision")
-    if held is not None and held != mixed_precision and int(os.environ.get("WORLD_SIZE", "1")) == 1:
+    if held is not None and held != mixed_precision and not is_launched():
         AcceleratorState._reset_state()
 
 
