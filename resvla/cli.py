@@ -32,6 +32,7 @@ COMMANDS = {
     "serve": ("resvla.serve.server", "serve a checkpoint over the openpi websocket protocol"),
     "experiment": ("resvla.studies.experiment", "run a paper-hypothesis preset (several seeds, report)"),
     "robustness": ("resvla.studies.robustness", "success under LIBERO-Plus's seven perturbation axes, policies side by side"),
+    "robustness-seeds": ("resvla.studies.robustness_seeds", "the robustness table over training seeds, from finished robustness studies"),
     "analyze": ("resvla.analysis.analyze", "mechanism diagnostics of checkpoints: loss collapse, transport, NFE 1, DCT spectrum"),
     "mechanisms": ("resvla.studies.mechanisms", "every variant on a clean and an obstacle suite (averaging fails there), seeds, report"),
     "style-study": ("resvla.studies.style_study", "which demonstration style separates the variants (collect, train, evaluate)"),

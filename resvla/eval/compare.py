@@ -75,16 +75,21 @@ def load(path: str | Path) -> dict[tuple, bool]:
 Run = dict[tuple, bool]  # one evaluation (one training seed): outcome by episode key
 
 
-def seed_interval(a: np.ndarray, b: np.ndarray, reps: int = 4000, seed: int = 0) -> tuple[float, float]:
+def seed_interval(a: np.ndarray, b: np.ndarray, reps: int = 4000, seed: int = 0,
+                  same_runs: bool = False) -> tuple[float, float]:
     """95 % percentile interval of mean_seeds(rate a) − mean_seeds(rate b) by a paired hierarchical
     bootstrap. `a` (seeds_a, E) and `b` (seeds_b, E) are outcomes on the same E episodes. Each replicate
     draws max(seeds_a, seeds_b) seed slots, each arm's seeds with replacement, then E episodes with
     replacement within each slot, the same episodes for both arms' run in that slot (the pairing).
-    Hand-written (scipy.stats.bootstrap resamples one level only); seeded, so a table reproduces."""
+    `same_runs`: row i of `a` and of `b` are one training run (one policy under two conditions), so a slot
+    draws one run for both. Hand-written (scipy.stats.bootstrap resamples one level only); seeded, so a
+    table reproduces."""
     rng = np.random.default_rng(seed)
     slots, episodes = max(len(a), len(b)), a.shape[1]
+    if same_runs and len(a) != len(b):
+        raise ValueError(f"same_runs needs one row per run in both: {len(a)} and {len(b)}")
     sa = rng.integers(0, len(a), (reps, slots))
-    sb = rng.integers(0, len(b), (reps, slots))
+    sb = sa if same_runs else rng.integers(0, len(b), (reps, slots))
     e = rng.integers(0, episodes, (reps, slots, episodes))
     diff = (a[sa[..., None], e].mean(-1) - b[sb[..., None], e].mean(-1)).mean(-1)  # (reps,)
     lo, hi = np.percentile(diff, [2.5, 97.5])

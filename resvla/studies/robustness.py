@@ -363,7 +363,7 @@ def plot(results: dict, path: str | Path | None = None):
            title=f"Robustness on {results['suite']} ({results['episodes_per_task']} episodes/task); "
                  "dashed: unperturbed")
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    fig.legend(loc="outside lower center", ncols=max(1, len(labels)), fontsize=8)  # outside: never over a bar
     if path is not None:
         fig.savefig(path, dpi=120)
     return fig
