@@ -5,7 +5,7 @@
 
 Runs nothing. Each directory is one policy's folder of a robustness study (its OUT/<policy>/, holding one
 evaluation per condition: none/, camera=3/, …) and stands for one training seed of its arm. For every
-condition that each run holds (the others are named and left out):
+condition that each run holds, finished (the others are named and left out):
 
 * each arm's success, the mean over its seeds, with every seed's rate beside it;
 * its change vs unperturbed: the mean over seeds of (perturbed − unperturbed) on the episodes all its runs
@@ -38,6 +38,7 @@ from resvla.eval.metrics import paired_difference_interval
 from resvla.studies.robustness import BASELINE
 
 TABLE_FILE, RESULTS_FILE, PLOT_FILE = "robustness_seeds.md", "robustness_seeds.json", "robustness_seeds.png"
+SUMMARY_FILE = "summary.json"  # as resvla.eval.summary writes it, after the last episode
 Cells = dict[str, cmp.Run]  # one training run: condition name → its evaluation's outcomes
 
 
@@ -46,11 +47,19 @@ def load_run(path: str | Path) -> Cells:
     path = Path(path)
     if not path.is_dir():
         raise UserError(f"{path}: not a directory (give a robustness study's policy folder, e.g. OUT/run_resvla)")
-    cells = {d.name: cmp.load(d) for d in sorted(path.iterdir()) if (d / cmp.EPISODES_FILE).is_file()}
-    if not cells:
+    found = [d for d in sorted(path.iterdir()) if (d / cmp.EPISODES_FILE).is_file()]
+    # `resvla eval` writes its summary when the last episode is in: without it the cell is still running, or
+    # was stopped, and its rate would be over fewer episodes than its neighbours'.
+    for d in found:
+        if not (d / SUMMARY_FILE).is_file():
+            print(f"note: {d}: no {SUMMARY_FILE} (still running, or stopped): left out", file=sys.stderr)
+    cells = {d.name: cmp.load(d) for d in found if (d / SUMMARY_FILE).is_file()}
+    if not found:
         raise UserError(f"{path}: no condition here holds a {cmp.EPISODES_FILE} (give the folder of one policy "
                         "inside a `resvla robustness --out` directory, e.g. OUT/run_resvla)")
     if BASELINE not in cells:
+        if (path / BASELINE).is_dir():
+            raise UserError(f"{path / BASELINE}: the unperturbed cell is not finished (no {SUMMARY_FILE})")
         raise UserError(f"{path}: no unperturbed cell ({BASELINE}/): the changes are measured against it")
     return cells
 

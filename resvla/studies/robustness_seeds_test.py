@@ -21,6 +21,7 @@ def _cell(folder, cond, outcomes, policy):
     lines = [json.dumps({"task": TASKS[i // 5], "episode": i % 5, "seed": 100 + i % 5, "success": bool(ok),
                          "perturb": perturb, "policy": policy}) for i, ok in enumerate(outcomes)]
     (d / "episodes.jsonl").write_text("\n".join(reversed(lines)) + "\n")
+    (d / "summary.json").write_text("{}\n")  # what marks a finished evaluation
 
 
 def _run(tmp_path, name, cells):
@@ -120,3 +121,15 @@ def test_same_runs_interval_needs_one_row_per_run_in_both():
 
     with pytest.raises(ValueError, match="one row per run"):
         seed_interval(np.ones((3, 4)), np.ones((2, 4)), same_runs=True)
+
+
+def test_an_unfinished_cell_is_left_out_and_named(tmp_path, capsys):
+    a = _run(tmp_path, "a", {"none": [1] * 10, "camera=3": [0] * 10, "light=3": [1] * 3})
+    (a / "light=3" / "summary.json").unlink()  # still running: 3 of its 10 episodes in
+    b = _run(tmp_path, "b", {"none": [1] * 10, "camera=3": [0] * 10, "light=3": [1] * 10})
+    result = rs.table({"A": [rs.load_run(a)], "B": [rs.load_run(b)]})
+    assert [r["condition"] for r in result["rows"]] == ["none", "camera=3"] and result["left_out"] == ["light=3"]
+    assert "light=3: no summary.json (still running, or stopped): left out" in capsys.readouterr().err
+    (a / "none" / "summary.json").unlink()
+    with pytest.raises(UserError, match="unperturbed cell is not finished"):
+        rs.load_run(a)
