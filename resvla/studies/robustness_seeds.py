@@ -137,7 +137,13 @@ def table(arms: dict[str, list[Cells]]) -> dict:
         for label in labels[1:]:
             row["vs_first"].append(cmp.arm_difference(label, ref, [r[cond] for r in arms[label]], labels[0]))
         rows.append(row)
-    return {"arms": labels, "seeds": {k: len(v) for k, v in arms.items()}, "rows": rows, "left_out": left_out}
+    perturbed = [r for r in rows if r["condition"] != BASELINE]
+    # the table's summary line, kept with the numbers: each arm's mean success and change over the perturbed rows
+    mean = {label: {"rate": float(np.mean([r["arms"][label]["rate"] for r in perturbed])),
+                    "change": float(np.mean([r["arms"][label]["change"]["delta"] for r in perturbed]))}
+            for label in labels} if perturbed else {}
+    return {"arms": labels, "seeds": {k: len(v) for k, v in arms.items()}, "rows": rows,
+            "mean_perturbed": mean, "left_out": left_out}
 
 
 def _seeds(rates: list[float]) -> str:
@@ -165,12 +171,11 @@ def to_markdown(result: dict) -> str:
             cells.append(f"{d['difference']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}]"
                          + (" **separated**" if d["separated"] else ""))
         body.append(cells)
-    perturbed = [r for r in rows if r["condition"] != BASELINE]
-    if perturbed:
+    if result["mean_perturbed"]:
         cells = ["**mean over the perturbed rows**"]
         for label in labels:
-            cells += [f"{np.mean([r['arms'][label]['rate'] for r in perturbed]):.2f}",
-                      f"{100 * np.mean([r['arms'][label]['change']['delta'] for r in perturbed]):+.0f}"]
+            m = result["mean_perturbed"][label]
+            cells += [f"{m['rate']:.2f}", f"{100 * m['change']:+.0f}"]
         cells += [""] * (len(labels) - 1)
         body.append(cells)
     seeds = ", ".join(f"{k} {v}" for k, v in result["seeds"].items())

@@ -63,6 +63,11 @@ def test_means_changes_and_differences_over_seeds(tmp_path):
         # the same outcomes under light=3: paired by (task, seed) within each run, every replicate is 0
         light = rows["light=3"]["arms"][label]["change"]
         assert (light["delta"], light["ci_low"], light["ci_high"]) == (0.0, 0.0, 0.0)
+    for label in ("A", "B"):  # the summary line: camera=3 and light=3 (Δ 0) averaged
+        m = result["mean_perturbed"][label]
+        cam, light = rows["camera=3"]["arms"][label], rows["light=3"]["arms"][label]
+        assert m["rate"] == pytest.approx((cam["rate"] + light["rate"]) / 2)
+        assert m["change"] == pytest.approx(cam["change"]["delta"] / 2)
     d = rows["none"]["vs_first"][0]
     assert d["label"] == "B" and d["seeds"] == [3, 3]
     assert d["difference"] == pytest.approx(rows["none"]["arms"]["A"]["rate"] - rows["none"]["arms"]["B"]["rate"])
