@@ -38,7 +38,9 @@ from resvla.eval.metrics import paired_difference_interval
 from resvla.studies.robustness import BASELINE
 
 TABLE_FILE, RESULTS_FILE, PLOT_FILE = "robustness_seeds.md", "robustness_seeds.json", "robustness_seeds.png"
-SUMMARY_FILE = "summary.json"  # as resvla.eval.summary writes it, after the last episode
+# as resvla.eval.summary writes it, after the last episode (not imported from there: that module pulls in every
+# simulator, 0.7 s of start-up for a command that reads files)
+SUMMARY_FILE = "summary.json"
 Cells = dict[str, cmp.Run]  # one training run: condition name → its evaluation's outcomes
 
 
@@ -50,10 +52,10 @@ def load_run(path: str | Path) -> Cells:
     found = [d for d in sorted(path.iterdir()) if (d / cmp.EPISODES_FILE).is_file()]
     # `resvla eval` writes its summary when the last episode is in: without it the cell is still running, or
     # was stopped, and its rate would be over fewer episodes than its neighbours'.
-    for d in found:
-        if not (d / SUMMARY_FILE).is_file():
-            print(f"note: {d}: no {SUMMARY_FILE} (still running, or stopped): left out", file=sys.stderr)
-    cells = {d.name: cmp.load(d) for d in found if (d / SUMMARY_FILE).is_file()}
+    finished = [d for d in found if (d / SUMMARY_FILE).is_file()]
+    for d in sorted(set(found) - set(finished)):
+        print(f"note: {d}: no {SUMMARY_FILE} (still running, or stopped): left out", file=sys.stderr)
+    cells = {d.name: cmp.load(d) for d in finished}
     if not found:
         raise UserError(f"{path}: no condition here holds a {cmp.EPISODES_FILE} (give the folder of one policy "
                         "inside a `resvla robustness --out` directory, e.g. OUT/run_resvla)")
